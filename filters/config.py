@@ -6,7 +6,17 @@ Every key of formats.md section 3 is accepted as written. The project adds
 * ``frame = "ICRF" | "mean-of-date"`` (top level): the frame of every output;
 * ``[sensor] optical_axis_offset_deg`` (19.90): optical axis from the vertex;
 * ``[spacecraft] longitude_deg`` (-47.0), ``latitude_deg`` (0.0): the
-  geostationary sub-satellite point used for parallax and aberration.
+  geostationary sub-satellite point used for parallax and aberration;
+* ``[sensor] type = "sun-earth"``: Explorer XI's sun and earth-horizon
+  sensors (seed 000). Its keys are :data:`SUN_EARTH_SENSOR_KEYS` (timing
+  sigmas in ms, the amplitude sigma in cosine units, the fan and field
+  geometry, the sun-sensor calibration); slit-scanner keys are refused for
+  it and vice versa;
+* ``[orbit]``: Moore's Appendix I mean elements at the tape epoch
+  (perigee/apogee heights, inclination, node, perigee argument, mean
+  anomaly, ``use_j2``), for the sun-earth sensor;
+* the ``[solve] free`` list accepts the parameters of the sensor's model
+  (:data:`ESTIMABLE` for the slit scanner, :data:`ESTIMABLE_SUN_EARTH`).
 
 A key the project does not know is refused with :class:`InputError` naming the
 file, the line and the key, so that a typo never passes silently.
@@ -33,7 +43,17 @@ else:  # pragma: no cover
 
 ESTIMABLE = ("xi1_deg", "xi2_deg", "s0_deg", "sdot_deg_s", "sddot_deg_s2", "sdddot_deg_s3",
              "gamma_deg", "sigma_deg", "epsilon_deg")
+ESTIMABLE_SUN_EARTH = ("xi1_deg", "xi2_deg", "xi1dot_deg_day", "xi2dot_deg_day", "s0_deg", "sdot_deg_s",
+                       "nutation_deg", "nutation_phase_deg", "nutation_rate_deg_s",
+                       "roll_deg", "roll_amplitude_deg", "roll_rate_deg_s", "roll_phase_deg",
+                       "sun_gain", "sun_gain_drift_per_day", "sun_cal_exponent", "earth_field_radius_deg")
 FRAMES = ("ICRF", "mean-of-date")
+SENSOR_TYPES = ("slit-scanner", "sun-earth")
+SLIT_SENSOR_KEYS = ("gamma_deg", "sigma_deg", "epsilon_deg", "slit_width_arcmin", "field_halfwidth_deg",
+                    "transit_sigma_us", "optical_axis_offset_deg")
+SUN_EARTH_SENSOR_KEYS = ("sun_fan_length_deg", "sun_fan_width_deg", "earth_field_radius_deg", "sun_sigma_ms",
+                         "earth_sigma_ms", "amplitude_sigma", "sun_gain", "sun_gain_drift_per_day",
+                         "sun_cal_exponent")
 
 
 @dataclass(frozen=True)
@@ -46,6 +66,40 @@ class SensorConfig:
     field_halfwidth_deg: float = 15.0
     transit_sigma_us: float = 30.0
     optical_axis_offset_deg: float = 19.90
+    # sun-earth sensor (Explorer XI, seed 000 "The Orientation Data")
+    sun_fan_length_deg: float = 120.0
+    sun_fan_width_deg: float = 10.0
+    earth_field_radius_deg: float = 5.0
+    sun_sigma_ms: float = 2.0          # solar-transit timing sigma
+    earth_sigma_ms: float = 5.0        # horizon / terminator edge timing sigma
+    amplitude_sigma: float = 0.03      # sun-spike amplitude sigma, in cosine units
+    sun_gain: float = 1.0              # calibration (models.sensors.sun_sensor)
+    sun_gain_drift_per_day: float = 0.0
+    sun_cal_exponent: float = 1.0
+
+    def estimable(self) -> tuple:
+        return ESTIMABLE_SUN_EARTH if self.type == "sun-earth" else ESTIMABLE
+
+
+@dataclass(frozen=True)
+class OrbitConfig:
+    """Moore's Appendix I mean elements at the tape epoch (heights in km above r0 = 6378 km)."""
+
+    perigee_height_km: float = 220.0
+    apogee_height_km: float = 1040.0
+    inclination_deg: float = 28.8
+    raan_deg: float = 0.0
+    argp_deg: float = 0.0
+    mean_anomaly_deg: float = 0.0
+    use_j2: bool = True
+
+    def orbit(self):
+        """The :class:`models.explorer_orbit.Orbit` these elements describe."""
+        from models.explorer_orbit import Orbit, nominal_a_e
+
+        a, e = nominal_a_e(self.perigee_height_km, self.apogee_height_km)
+        return Orbit(a_km=a, e=e, inclination_deg=self.inclination_deg, raan_deg=self.raan_deg,
+                     argp_deg=self.argp_deg, mean_anomaly_deg=self.mean_anomaly_deg, use_j2=self.use_j2)
 
 
 @dataclass(frozen=True)
@@ -81,6 +135,7 @@ class Config:
     apriori: AprioriConfig | None = None
     solve: SolveConfig = field(default_factory=SolveConfig)
     spacecraft: SpacecraftConfig = field(default_factory=SpacecraftConfig)
+    orbit: OrbitConfig | None = None
 
     def slit_parameters(self) -> dict:
         """Nominal slit angles as a parameter mapping."""
@@ -89,7 +144,7 @@ class Config:
 
 
 SECTIONS = {"sensor": SensorConfig, "search": SearchConfig, "apriori": AprioriConfig,
-            "solve": SolveConfig, "spacecraft": SpacecraftConfig}
+            "solve": SolveConfig, "spacecraft": SpacecraftConfig, "orbit": OrbitConfig}
 TOP_LEVEL = {"frame"}
 
 
@@ -125,6 +180,8 @@ def parse_config(text: str, path="<string>") -> Config:
         match = re.search(r"line (\d+)", str(exc))
         raise InputError(path, int(match.group(1)) if match else None, f"not valid TOML: {exc}") from None
     kwargs = {"path": str(path)}
+    sensor_type = raw.get("sensor", {}).get("type", "slit-scanner") if isinstance(raw.get("sensor"), dict) else "slit-scanner"
+    estimable = ESTIMABLE_SUN_EARTH if sensor_type == "sun-earth" else ESTIMABLE
     for key, value in raw.items():
         if key in TOP_LEVEL:
             if value not in FRAMES:
@@ -143,17 +200,24 @@ def parse_config(text: str, path="<string>") -> Config:
             if name not in known:
                 raise InputError(path, _line_of(text, key, name), f"unknown key {name!r} in [{key}]")
             if key == "sensor" and name == "type":
-                if item != "slit-scanner":
+                if item not in SENSOR_TYPES:
                     raise InputError(path, _line_of(text, key, name),
-                                     f"[sensor] type {item!r} is not supported (known: 'slit-scanner')")
+                                     f"[sensor] type {item!r} is not supported (known: {', '.join(map(repr, SENSOR_TYPES))})")
+                values[name] = item
+            elif key == "sensor" and name in (SLIT_SENSOR_KEYS if sensor_type == "sun-earth" else SUN_EARTH_SENSOR_KEYS):
+                raise InputError(path, _line_of(text, key, name),
+                                 f"[sensor] {name!r} does not apply to a {sensor_type!r} sensor")
+            elif key == "orbit" and name == "use_j2":
+                if not isinstance(item, bool):
+                    raise InputError(path, _line_of(text, key, name), "[orbit] use_j2 must be true or false")
                 values[name] = item
             elif key == "solve" and name == "free":
                 if not isinstance(item, list) or not all(isinstance(v, str) for v in item):
                     raise InputError(path, _line_of(text, key, name), "[solve] free must be a list of parameter names")
-                unknown = [v for v in item if v not in ESTIMABLE]
+                unknown = [v for v in item if v not in estimable]
                 if unknown:
                     raise InputError(path, _line_of(text, key, name),
-                                     f"[solve] free: unknown parameter(s) {', '.join(unknown)}; known: {', '.join(ESTIMABLE)}")
+                                     f"[solve] free: unknown parameter(s) {', '.join(unknown)}; known: {', '.join(estimable)}")
                 values[name] = tuple(item)
             else:
                 values[name] = _check_number(path, text, key, name, item)

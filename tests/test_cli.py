@@ -82,6 +82,11 @@ def test_bad_scenario_file_names_line(tmp_path, capsys):
 def test_config_bundled_files_load():
     for path in sorted((data_dir() / "sensors").glob("*.toml")):
         config = load_config(path)
+        if config.sensor.type == "sun-earth":  # Explorer XI: 10 rpm = 6 s (seed 000)
+            assert config.search.period_min_s < 6.0 < config.search.period_max_s
+            assert config.orbit.orbit().a_km == 7008.0  # 220 x 1040 km above r0 = 6378 km
+            continue
+        config = load_config(path)
         assert config.sensor.gamma_deg == -11.102  # Appendix D
         assert config.search.period_min_s < config.search.period_max_s
 
