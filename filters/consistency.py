@@ -3,6 +3,14 @@
 * NIS ``y^2 / S`` per update, its mean over all updates and over windows,
   with two-sided 95 % bounds of a mean of ``n`` chi-square(dof) variables:
   ``chi2.ppf([0.025, 0.975], n dof) / n`` (scipy.stats.chi2);
+* the same for a gated filter: an update is accepted only when its NIS is
+  inside its acceptance region ``NIS <= c_k`` (the chi-square gate, narrowed
+  by the clutter test), so its NIS follows the chi-square *truncated* at
+  ``c_k``: mean ``F3(c)/F1(c)`` and second moment ``3 F5(c)/F1(c)`` (F_k the
+  chi-square(k) CDF: ``x^m f_1(x)`` is proportional to ``f_{1+2m}(x)``), and
+  the mean over updates has the two-sided 95 % bounds of a sum of
+  independent such variables (normal approximation, n in the thousands):
+  :func:`gated_mean_bounds95`;
 * NEES ``e^T P^-1 e`` against a simulation truth, with the same bounds for
   dimension ``n_x`` (averaged over independent runs; over the updates of
   one run the values are correlated, so its bound is indicative only);
@@ -27,11 +35,44 @@ def mean_bounds95(n: int, dof: int = 1) -> list:
     return [float(chi2.ppf(0.025, n * dof) / n), float(chi2.ppf(0.975, n * dof) / n)]
 
 
-def nis_summary(nis, dof: int = 1, window: int = 100) -> dict:
+def truncated_chi2_moments(limit, dof: int = 1):
+    """Mean and variance of chi-square(``dof``) conditioned on ``x <= limit`` (arrays allowed).
+
+    >>> m, v = truncated_chi2_moments(10.8276)       # the 0.999 gate of one degree of freedom
+    >>> round(float(m), 4), round(float(v), 3)
+    (0.9883, 1.861)
+    """
+    from scipy.stats import chi2
+
+    c = np.asarray(limit, dtype=float)
+    k = float(dof)
+    F0 = chi2.cdf(c, k)
+    m1 = k * chi2.cdf(c, k + 2) / F0
+    m2 = k * (k + 2) * chi2.cdf(c, k + 4) / F0
+    return m1, m2 - m1 * m1
+
+
+def gated_mean_bounds95(limits, dof: int = 1) -> tuple:
+    """(expected mean, [lo, hi]) of the mean NIS of updates accepted inside ``NIS <= limits[k]``."""
+    limits = np.asarray(limits, dtype=float)
+    n = limits.size
+    if n == 0:
+        return None, [None, None]
+    m, v = truncated_chi2_moments(limits, dof)
+    mean = float(np.mean(m))
+    half = 1.959963984540054 * float(np.sqrt(np.sum(v))) / n
+    return mean, [mean - half, mean + half]
+
+
+def nis_summary(nis, dof: int = 1, window: int = 100, limits=None) -> dict:
     nis = np.asarray(nis, dtype=float)
     n = nis.size
     out = {"nis_mean": float(nis.mean()) if n else None, "nis_dof": int(dof), "nis_count": int(n),
            "nis_bounds95": mean_bounds95(n, dof)}
+    if limits is not None and n:
+        limits = np.asarray(limits, dtype=float)
+        if np.isfinite(limits).all():
+            out["nis_gated_mean_expected"], out["nis_gated_bounds95"] = gated_mean_bounds95(limits, dof)
     if n >= window:
         w = nis[: (n // window) * window].reshape(-1, window).mean(axis=1)
         lo, hi = mean_bounds95(window, dof)
@@ -93,7 +134,8 @@ def consistency_block(updates, errors=None, covariances=None, window: int = 100,
     nis = np.array([u.nis for u in updates])
     y = np.array([u.innovation_s for u in updates]) * 1e6
     S = np.array([u.S_s2 for u in updates]) * 1e12
-    out = nis_summary(nis, 1, window)
+    limits = [getattr(u, "nis_limit", np.inf) for u in updates]
+    out = nis_summary(nis, 1, window, limits)
     out["whiteness"] = whiteness(y / np.sqrt(S), lags) if nis.size > 3 else {}
     out["residual_means"] = residual_means([u.source for u in updates], [u.slit for u in updates], y, S)
     if errors is not None and len(errors):

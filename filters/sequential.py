@@ -50,9 +50,18 @@ must also beat the clutter hypothesis (``clutter_test``): ``P_D N(y; 0, S)``
 measured density of pulses that did not associate (per second), the
 likelihood-ratio test of a target against uniform clutter (Bar-Shalom & Li,
 PDA), applied once ``S < 4 R`` (with a diffuse prior it would reject true
-pulses of large innovation and bias the estimate). Over 100 seeded passes at
-50 noise pulses/s it lowers the noise pulses among the updates from 3.2 to
-2.3 % (tests/benchmarks/bench_sequential.py). A pulse with none is noise and never updates the state.
+pulses of large innovation and bias the estimate). The pulse width joins both
+likelihoods (``width_test``): log-normal width models learned online per
+(source, slit) from its associated pulses and for clutter from the pulses
+that associated with nothing. A rarely detected (source, slit) is not used
+while a pulse in its gate would be its own with probability below
+``min_source_posterior`` (0.95): ``P_D / (P_D + (1 - P_D) q)``, q the chance
+of a clutter pulse in its gate at a missed transit. Each update records its
+acceptance region ``NIS <= nis_limit`` (gate and clutter test), from which
+:mod:`filters.consistency` derives the bounds of the gated NIS mean. Over
+seeded passes at 50 noise pulses/s the noise pulses among the updates fall
+from 2.4 % (time likelihood only) to 0.6 %
+(tests/benchmarks/bench_sequential.py). A pulse with none is noise and never updates the state.
 
 Divergence: the NIS mean over the last ``window`` updates above its
 ``1 - 1e-6`` chi-square bound, no association for ``starve_scans`` spin
@@ -138,6 +147,9 @@ class FilterSettings:
     starve_scans: float = 3.0              # no association over this many spin periods while transits passed
     clutter_test: bool = True              # the best candidate must beat the measured clutter density
     lookahead: bool = True                 # hold an association until its gate closes (best pulse wins)
+    width_test: bool = True                # pulse width joins the likelihood (learned per source/slit and for clutter)
+    min_source_posterior: float = 0.95     # a (source, slit) is used only while a pulse in its gate is its own
+                                           # with at least this probability (its P_D against the clutter rate)
     ukf_alpha: float = 1e-3
     ukf_beta: float = 2.0
     ukf_kappa: float | None = None         # default 3 - n
@@ -518,6 +530,7 @@ class Update:
     S_s2: float
     nis: float
     k: int                      # index into the stored history
+    nis_limit: float = float("inf")   # the acceptance region of this update: NIS <= nis_limit (gate, clutter test)
 
 
 class Filter:
@@ -555,6 +568,10 @@ class Filter:
         self._pending = None               # association held until its gate closes
         self.detections_per_scan = None    # expected associations per spin period (from detection counts)
         self._ready = None                 # update committed outside step (table change), returned by step
+        # pulse-width model (log width): Welford (n, mean, M2) per (source, slit) and for clutter
+        self._wstat = np.zeros((len(self.names), 3, 3))
+        self._wnoise = np.zeros(3)
+        self._width = float("nan")
         noise = settings.process
         qa = (noise.axis_arcsec_per_sqrt_h * ARCSEC_DEG) ** 2 / 3600.0
         qs = (noise.slit_arcsec_per_sqrt_h * ARCSEC_DEG) ** 2 / 3600.0
@@ -736,7 +753,7 @@ class Filter:
                       marks=base is None)
 
     # ------------------------------------------------------------ one pulse
-    def step(self, t: float, row: int = -1, set_id: int = 1) -> Update | None:
+    def step(self, t: float, row: int = -1, set_id: int = 1, width: float = float("nan")) -> Update | None:
         """Process a pulse at ``t``; returns the :class:`Update` committed by this call or None.
 
         With ``lookahead`` (default) the association of a pulse is held until its candidate
@@ -748,6 +765,7 @@ class Filter:
         if self._t_first is None:
             self._t_first = t
         self._n_seen += 1
+        self._width = width
         done = self._ready
         self._ready = None
         pend = self._pending
@@ -755,6 +773,8 @@ class Filter:
             done = self._commit_pending()
             pend = None
         cand = self._associate(t, row, set_id)
+        if cand is None:
+            self._learn_clutter_width(width)
         if not self.settings.lookahead:
             if cand is None:
                 self._n_clutter += 1
@@ -790,6 +810,37 @@ class Filter:
         if up is None:
             self._n_clutter += 1
         return up
+
+    # ------------------------------------------------------------ pulse widths
+    WIDTH_MIN_N = 8          # associations of a (source, slit) before its width model is used
+    WIDTH_SD_FLOOR = 0.02    # floor of the log-width sd (2 %)
+
+    @staticmethod
+    def _welford(stat, x):
+        stat[0] += 1.0
+        d = x - stat[1]
+        stat[1] += d / stat[0]
+        stat[2] += d * (x - stat[1])
+
+    def _learn_clutter_width(self, width: float) -> None:
+        if self.settings.width_test and width > 0:
+            self._welford(self._wnoise, math.log(width))
+
+    def width_log_ratio(self, source_index: int, slit: int, width: float) -> float:
+        """``log f_source(w) - log f_clutter(w)`` of a pulse width (log-normal models learned from the
+        associated pulses of this (source, slit) and from the pulses that associated with nothing);
+        0 until both models have :data:`WIDTH_MIN_N` pulses, or without a width."""
+        if not (self.settings.width_test and width > 0):
+            return 0.0
+        a = self._wstat[source_index, slit - 1]
+        b = self._wnoise
+        if a[0] < self.WIDTH_MIN_N or b[0] < self.WIDTH_MIN_N:
+            return 0.0
+        lw = math.log(width)
+        sa = max(math.sqrt(a[2] / (a[0] - 1.0)), self.WIDTH_SD_FLOOR)
+        sb = max(math.sqrt(b[2] / (b[0] - 1.0)), self.WIDTH_SD_FLOOR)
+        za, zb = (lw - a[1]) / sa, (lw - b[1]) / sb
+        return -0.5 * za * za - math.log(sa) + 0.5 * zb * zb + math.log(sb)
 
     def clutter_rate_hz(self, t: float) -> float:
         """Pulses per second that did not associate so far (noise and untracked sources), at least
@@ -838,21 +889,36 @@ class Filter:
             nis = y * y / S
             if nis > self.gate:
                 continue
-            score = -0.5 * nis - 0.5 * math.log(S) + self.log_prior[src[c], sl[c] - 1]
+            wl = self.width_log_ratio(int(src[c]), int(sl[c]), self._width)
+            score = -0.5 * nis - 0.5 * math.log(S) + self.log_prior[src[c], sl[c] - 1] + wl
             if best is None or score > best[0]:
                 best = (score, c, PH, y, S, nis)
         if best is None:
             return None
-        # likelihood ratio against clutter: P_D N(y; 0, S) must exceed the clutter density (per second)
-        # (only once the predicted time is known to better than sqrt(3) timing sigmas: with a diffuse
-        # prior the test would reject the true pulses of large innovation and bias the estimate)
-        if (self.settings.clutter_test and best[4] < 4.0 * R
-                and best[0] - self._log_2pi <= math.log(self.clutter_rate_hz(t))):
-            return None
+        # likelihood ratio against clutter: P_D N(y; 0, S) f_source(w) must exceed the clutter density
+        # (per second) times f_clutter(w) (only once the predicted time is known to better than sqrt(3)
+        # timing sigmas: with a diffuse prior the test would reject the true pulses of large innovation
+        # and bias the estimate). Its acceptance region in NIS is recorded with the update.
+        limit = self.gate
         score, c, PH, y, S, nis = best
+        if self.settings.clutter_test and S < 4.0 * R:
+            rate = self.clutter_rate_hz(t)
+            rest = score + 0.5 * nis - self._log_2pi - math.log(rate)
+            if rest - 0.5 * nis <= 0.0:
+                return None
+            limit = min(limit, 2.0 * rest)
+            # a rarely detected (source, slit) (P_D from the initialisation's counts): at each transit it
+            # misses, a clutter pulse falls in its gate with probability q = rate x gate width, so a pulse
+            # in its gate is its own with probability P_D / (P_D + (1 - P_D) q); below the setting, the
+            # source is not used (at 50 noise/s and P_D 0.1, 7 % of its associations would be noise)
+            p_d = math.exp(self.log_prior[src[c], sl[c] - 1])
+            if p_d < 1.0:
+                q = rate * 2.0 * math.sqrt(limit * S)
+                if p_d < self.settings.min_source_posterior * (p_d + (1.0 - p_d) * q):
+                    return None
         deadline = (tp[c] - float(J[c] @ dx)) + math.sqrt(self.gate * S)     # the candidate's gate closes
         return {"score": score, "c": c, "PH": PH, "y": y, "S": S, "nis": nis, "P": P, "t": t, "row": row,
-                "set_id": set_id, "deadline": deadline, "table": tab}
+                "set_id": set_id, "deadline": deadline, "table": tab, "limit": limit, "width": self._width}
 
     def _commit(self, cand: dict) -> Update | None:
         """The Kalman update (EKF Joseph form, or UKF) of an associated pulse."""
@@ -887,7 +953,11 @@ class Filter:
         self._used_t.append(tp[c])
         self._used_code.append(int(src[c]) * 4 + int(sl[c]))
         up = Update(t=float(t), row=int(row), set_id=int(set_id), source=self.names[int(src[c])],
-                    slit=int(sl[c]), innovation_s=float(y), S_s2=float(S), nis=float(nis), k=len(raw["t"]) - 1)
+                    slit=int(sl[c]), innovation_s=float(y), S_s2=float(S), nis=float(nis), k=len(raw["t"]) - 1,
+                    nis_limit=float(cand.get("limit", self.gate)))
+        w = cand.get("width", float("nan"))
+        if self.settings.width_test and w > 0:
+            self._welford(self._wstat[int(src[c]), int(sl[c]) - 1], math.log(w))
         self.updates.append(up)
         self._offsets()
         if np.greater(np.abs(self._dx), self.layout.tol).any() and self.sensor is not None:
@@ -1106,7 +1176,7 @@ class Tracker:
                 if self.filter is None:
                     self.buffer.append((int(set_id), float(t), kind, float(width), int(row)))
                     return
-        self._track(int(set_id), float(t), kind, int(row))
+        self._track(int(set_id), float(t), kind, int(row), float(width))
 
     def finish(self) -> None:
         if self.filter is None and self.buffer:
@@ -1169,20 +1239,20 @@ class Tracker:
             if self.filter is None:      # diverged again while replaying: keep the rest for the next acquisition
                 self.buffer.append(r)
                 continue
-            self._track(r[0], r[1], r[2], r[4])
+            self._track(r[0], r[1], r[2], r[4], r[3])
 
     def _directions(self, set_id, t):
         f = self.filter
         sdot = f.spin_rate_deg_s
         return self.sky.directions(set_id, self.first_t.get(set_id, t) + 12.5 * 360.0 / sdot)[self.segments[-1].keep]
 
-    def _track(self, set_id, t, kind, row):
+    def _track(self, set_id, t, kind, row, width=float("nan")):
         if kind != "pulse":
             return
         f = self.filter
         if not f.table_ok(t, set_id):
             f.ensure_table(t, set_id, self._directions(set_id, t), self.sensor)
-        up = f.step(t, row, set_id)
+        up = f.step(t, row, set_id, width)
         if t - self._last_pulse_t > 0.5:          # a gap in the data: the rate window restarts
             self._rate_since = t
         self._last_pulse_t = t
