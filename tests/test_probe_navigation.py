@@ -165,3 +165,24 @@ def test_40us_noise_error_within_reported_covariance(sim):
     R = rsw_basis(sim.truth_state)
     sig_rsw = np.sqrt(np.diag(R @ sol.covariance[:3, :3] @ R.T))
     assert sig_rsw[2] > max(sig_rsw[:2]), f"sigma radial/along/cross {sig_rsw} km"
+
+
+def test_cli_writer_tape_and_truth_agree_with_the_simulation(sim, tmp_path):
+    """simulate_nav_probe_cli (the `simulate-nav --scenario probe` body): the tape re-reads to the simulated
+    transits of the same seed and interval, with 40 us noise, one truth row per pulse."""
+    import argparse
+    import json
+
+    from filters.tape import read_tape
+
+    args = argparse.Namespace(seed=7, out=str(tmp_path), interval=1800.0, sigma_us=None, quiet=True, table="4-IV")
+    assert SP.simulate_nav_probe_cli(args) == 0
+    tape = read_tape(tmp_path / "probe-1968-07-20.csv")
+    doc = json.loads((tmp_path / "probe-1968-07-20.truth.json").read_text())
+    assert len(tape) == len(doc["rows"]) == len(sim)
+    t_true = np.array([r["t_true"] for r in doc["rows"]])
+    assert np.max(np.abs(t_true - np.sort(sim.t_true))) < 1e-9
+    noise_us = (np.asarray(tape.t) - t_true) * 1e6
+    # 216 N(0, 40 us) draws: sample sigma within 4 standard errors (40 / sqrt(2 n))
+    assert abs(noise_us.std() - 40.0) < 4 * 40.0 / np.sqrt(2 * noise_us.size), noise_us.std()
+    assert doc["probe"]["ra_deg"] == pytest.approx(sim.ejection_ra_deg, abs=1e-12)
