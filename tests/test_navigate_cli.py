@@ -1,0 +1,77 @@
+"""``spintrack navigate`` without ``--truth``: Moon labels and per-set attitudes from the tapes (issue 6).
+
+A two-night arc (25-26 Sept 1968, data sets every 900 s) written by
+``simulate-nav --stars`` (stars, noise pulses and the Moon on each tape).
+References: the simulation truth's row labels, and the orbit that
+``navigate --truth`` fits to the same transit times with the true labels
+and attitudes.
+"""
+import json
+
+import numpy as np
+import pytest
+
+from filters.cli import main
+
+
+@pytest.fixture(scope="module")
+def arc(tmp_path_factory):
+    out = tmp_path_factory.mktemp("nav")
+    assert main(["simulate-nav", "--seed", "3", "--out", str(out), "--stars", "--days", "2",
+                 "--interval", "900", "--quiet"]) == 0
+    tapes = sorted(str(p) for p in out.glob("moon-*.csv"))
+    truths = [t.replace(".csv", ".truth.json") for t in tapes]
+    cfg = str(out / "nav-config.toml")
+    stars, truth = str(out / "orbit-stars.json"), str(out / "orbit-truth.json")
+    assert main(["navigate", *tapes, "--config", cfg, "--out", stars, "--quiet"]) == 0
+    assert main(["navigate", *tapes, "--config", cfg, "--out", truth, "--truth", *truths, "--quiet"]) == 0
+    return out, tapes, truths, cfg, json.load(open(stars)), json.load(open(truth))
+
+
+def test_identification_labels_the_moon_egresses(arc):
+    """Without --truth the identification finds the truth's Moon egresses (>= 95 % of them) and labels
+    no other pulse as the Moon."""
+    _, tapes, truths, _, doc, _ = arc
+    assert doc["labels_from"] == "identification" and doc["attitude_from"].startswith("stars")
+    for pt, tpath in zip(doc["per_tape"], truths):
+        rows = json.load(open(tpath))["rows"]
+        n_true = sum(1 for r in rows if r["source"] == "Moon")
+        assert pt["identification"] == "identified", pt
+        assert all(s["status"] == "solved" for s in pt["sets"]), pt["sets"]
+        assert 0.95 * n_true <= pt["n_moon"] <= n_true, f"{pt['tape']}: {pt['n_moon']} of {n_true} Moon egresses"
+
+
+def test_orbit_without_truth_agrees_with_truth_labels(arc):
+    """Both converge; the position at the epoch from star attitudes agrees with the one from the true
+    attitudes within 3 x the quadrature sum of their scaled sigmas (the two fits share the timing noise,
+    so this bounds the effect of the per-set attitude errors, which the a-priori covariance omits), and
+    the RMS residual grows by no more than the attitude errors can explain (< 1.5 x)."""
+    *_, stars, truth = arc
+    assert stars["converged"] and truth["converged"], (stars["reason"], truth["reason"])
+    r_s, r_t = np.array(stars["state"]["r_km"]), np.array(truth["state"]["r_km"])
+    P_s = np.array(stars["covariance"])[:3, :3] * stars["variance_factor"]
+    P_t = np.array(truth["covariance"])[:3, :3] * truth["variance_factor"]
+    tol = 3.0 * np.sqrt(np.diag(P_s) + np.diag(P_t))
+    d = r_s - r_t
+    assert np.all(np.abs(d) < tol), f"position difference {d.round(1)} km, tolerance {tol.round(1)} km"
+    assert stars["n_used"] >= 0.95 * truth["n_used"], (stars["n_used"], truth["n_used"])
+    assert stars["rms_residual_us"] < 1.5 * truth["rms_residual_us"], (stars["rms_residual_us"],
+                                                                       truth["rms_residual_us"])
+
+
+def test_bad_tape_exits_2_with_file_and_line(tmp_path, capsys):
+    """A tape row whose time is not a number: exit 2, 'file:line' on standard error, no output written."""
+    from filters.cmd_navigate import NAV_CONFIG
+    from models.orbit.simulate_nav import SLIT_DAY270
+
+    cfg = tmp_path / "nav-config.toml"
+    cfg.write_text(NAV_CONFIG.format(sigma_us=30.0, **SLIT_DAY270))
+    bad = tmp_path / "bad.csv"
+    lines = ["# format: spintrack-tape/1", "# epoch: 1968-09-25T00:00:00Z", "set,t,kind,width,amplitude",
+             "1,10548.05579,pulse,0.000184,", "1,not-a-time,pulse,0.001,", "1,10548.07502,pulse,0.000203,"]
+    bad.write_text("\n".join(lines) + "\n")
+    rc = main(["navigate", str(bad), "--config", str(cfg), "--out", str(tmp_path / "o.json"), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert f"{bad}:5" in err, err
+    assert not (tmp_path / "o.json").exists()
