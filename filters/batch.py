@@ -40,6 +40,23 @@ epoch-referred ``s0`` of a set far from the epoch is an extrapolation whose
 correlation with ``sdot`` would ruin the conditioning; the conversion is
 linear and the covariance is carried through it exactly.
 
+Second sensor model (Explorer XI, seed 000 Appendix IV): with
+``model=ExplorerSpin`` the rows are Moore's observations, each with a
+``kind`` (:data:`KIND_NAMES`): solar transit time and earth edge times
+(horizon or terminator channel) with the same first-Newton-step time
+residual of their constraints (:func:`models.sensors.sun_sensor.sun_constraint`,
+:func:`models.sensors.earth_sensor.earth_constraint`), and sun amplitudes
+whose residual is in cosine units, ``k - s . o`` with k from the
+calibration (Appendix IV, "Amplitude of sun signal"). Rows carry their own
+a-priori sigma (``Observations.sigma``: s for times, cosine for
+amplitudes; the weight is its inverse square, Appendix IV "Examination")
+and an ``extra`` vector (the Sun unit for earth rows); the sensor
+calibration terms (``sun_gain``, ...) and ``earth_field_radius_deg`` are
+parameters of the problem. Rows are grouped by kind and each group runs
+its own jitted kernel (the slit scanner is the one-group case, unchanged).
+Residual statistics are reported per kind (``rms_by_kind``); rejection and
+the variance factor work on residuals divided by their sigma.
+
 Several data sets: :func:`solve` with ``joint=True`` fits per-set azimuth
 terms with shared axis and slit terms; :func:`solve_per_set` solves each set
 alone (Tables 3-VI, 4-III).
@@ -67,6 +84,7 @@ from typing import Mapping, Sequence
 import numpy as np
 
 from models.attitude import FixedAxis, Precessional
+from models.attitude_explorer import ExplorerSpin
 from models.sensors.base import bucket_size, pad_rows
 from models.sensors.slit_scanner import SLIT_PARAMETERS, slit_constraint
 
@@ -86,12 +104,37 @@ ILL_CONDITIONED = 100.0      # condition number worth a warning (correlations be
 CHAINS = {
     FixedAxis.name: (("s0_deg", "sdot_deg_s", "sddot_deg_s2", "sdddot_deg_s3"),),
     Precessional.name: (("psi0_deg", "psidot_deg_s"), ("phi0_deg", "phidot_deg_s")),
+    ExplorerSpin.name: (("s0_deg", "sdot_deg_s"),),
 }
+
+# Measurement kinds (Observations.kind). The slit scanner's transits are kind 0;
+# Moore's Appendix IV observations are the others.
+KIND_SLIT, KIND_SUN_TIME, KIND_SUN_AMPLITUDE, KIND_EARTH_HORIZON, KIND_EARTH_TERMINATOR = 0, 1, 2, 3, 4
+KIND_NAMES = {KIND_SLIT: "slit transit", KIND_SUN_TIME: "sun time", KIND_SUN_AMPLITUDE: "sun amplitude",
+              KIND_EARTH_HORIZON: "earth horizon", KIND_EARTH_TERMINATOR: "earth terminator"}
+TIME_KINDS = (KIND_SLIT, KIND_SUN_TIME, KIND_EARTH_HORIZON, KIND_EARTH_TERMINATOR)   # residuals in s
+# sensor parameters of each attitude model's problem (after the attitude terms)
+SUN_EARTH_PARAMETERS = ("sun_gain", "sun_gain_drift_per_day", "sun_cal_exponent", "earth_field_radius_deg")
+SENSOR_PARAMETERS = {ExplorerSpin.name: SUN_EARTH_PARAMETERS}
+SENSOR_DEFAULTS = {ExplorerSpin.name: {"sun_gain": 1.0, "sun_gain_drift_per_day": 0.0, "sun_cal_exponent": 1.0,
+                                       "earth_field_radius_deg": 5.0}}
 
 
 def model_parameters(model=FixedAxis) -> tuple:
-    """Every estimable parameter of ``model``: attitude terms then slit angles."""
-    return tuple(model.parameters) + SLIT_PARAMETERS
+    """Every estimable parameter of ``model``: attitude terms then sensor terms
+    (slit angles; for :class:`ExplorerSpin` the sun calibration and the earth
+    field radius, :data:`SUN_EARTH_PARAMETERS`)."""
+    return tuple(model.parameters) + SENSOR_PARAMETERS.get(model.name, SLIT_PARAMETERS)
+
+
+def model_defaults(model=FixedAxis) -> dict:
+    """Default values of the parameters of ``model``'s problem that have one."""
+    return {**SENSOR_DEFAULTS.get(model.name, {}), **model.defaults}
+
+
+def is_slit_model(model) -> bool:
+    """Whether ``model``'s rows are slit-scanner transits (else Moore's sun/earth rows)."""
+    return model.name not in SENSOR_PARAMETERS
 
 
 def chain_keys(model=FixedAxis) -> tuple:
@@ -108,6 +151,14 @@ class Observations:
     ``target`` is the constraint value at the event (0 for a point source).
     ``row`` indexes the tape row each transit came from (reported for
     rejected transits). ``frame`` names S1 ("ICRF" or "mean-of-date").
+
+    Sun/earth rows (Moore, Appendix IV): ``kind`` per row (:data:`KIND_NAMES`,
+    default all :data:`KIND_SLIT`; ``slit`` is 0 on other rows);
+    ``directions`` is the Sun unit for sun rows and the spacecraft -> Earth
+    centre vector in Earth radii for earth rows; ``target`` the raw spike
+    amplitude on amplitude rows; ``extra`` (N, 3) the Sun unit on earth
+    rows; ``sigma`` the a-priori sigma of each row (s for time rows, cosine
+    units for amplitude rows; None: ``solve``'s uniform ``sigma_us``).
     """
 
     t: np.ndarray
@@ -120,6 +171,9 @@ class Observations:
     frame: str = "ICRF"
     n_pulses: int | None = None
     skipped: dict = field(default_factory=dict)
+    kind: np.ndarray | None = None
+    sigma: np.ndarray | None = None
+    extra: np.ndarray | None = None
 
     def __post_init__(self):
         self.t = np.asarray(self.t, dtype=np.float64).reshape(-1)
@@ -131,12 +185,22 @@ class Observations:
         self.source = ["?"] * n if self.source is None else list(self.source)
         self.row = np.arange(n) if self.row is None else np.asarray(self.row, dtype=np.int64).reshape(-1)
         self.target = np.zeros(n) if self.target is None else np.asarray(self.target, dtype=np.float64).reshape(-1)
-        for name in ("slit", "set_id", "row", "target"):
+        self.kind = (np.zeros(n, dtype=np.int64) if self.kind is None
+                     else np.asarray(self.kind, dtype=np.int64).reshape(-1))
+        if self.sigma is not None:
+            self.sigma = np.broadcast_to(np.asarray(self.sigma, dtype=np.float64), (n,)).copy()
+        self.extra = (np.zeros((n, 3)) if self.extra is None
+                      else np.broadcast_to(np.asarray(self.extra, dtype=np.float64), (n, 3)).copy())
+        for name in ("slit", "set_id", "row", "target", "kind"):
             if getattr(self, name).shape[0] != n:
                 raise ValueError(f"Observations.{name} has {getattr(self, name).shape[0]} rows, t has {n}")
         if len(self.source) != n:
             raise ValueError(f"Observations.source has {len(self.source)} rows, t has {n}")
-        if n and not np.isin(self.slit, (1, 2, 3)).all():
+        if n and not np.isin(self.kind, tuple(KIND_NAMES)).all():
+            raise ValueError(f"Observations.kind must be one of {sorted(KIND_NAMES)}")
+        if self.sigma is not None and not np.all(self.sigma > 0):
+            raise ValueError("Observations.sigma must be positive")
+        if n and not np.isin(self.slit[self.kind == KIND_SLIT], (1, 2, 3)).all():
             raise ValueError("Observations.slit must be 1, 2 or 3")
         if self.n_pulses is None:
             self.n_pulses = n
@@ -149,7 +213,8 @@ class Observations:
         idx = np.flatnonzero(mask) if mask.dtype == bool else mask
         return replace(self, t=self.t[idx], directions=self.directions[idx], slit=self.slit[idx],
                        set_id=self.set_id[idx], source=[self.source[i] for i in idx], row=self.row[idx],
-                       target=self.target[idx])
+                       target=self.target[idx], kind=self.kind[idx],
+                       sigma=None if self.sigma is None else self.sigma[idx], extra=self.extra[idx])
 
     def sets(self) -> list:
         return sorted(set(int(s) for s in self.set_id))
@@ -312,6 +377,95 @@ def _kernels(model, newton_steps: int):
     return jax.jit(jax.vmap(f, in_axes=axes)), jax.jit(jax.vmap(f_and_jac, in_axes=axes))
 
 
+@lru_cache(maxsize=None)
+def _row_residual_sun_earth(model, kind: int, newton_steps: int):
+    """r(p, t, vector, target, extra) of one of Moore's observations (Appendix IV, "Examination").
+
+    * sun time: ``g = j4 . S`` (the fan plane, :func:`~models.sensors.sun_sensor.sun_constraint`;
+      Moore's ``s . do/dt = 0``), r = observed - computed time (s);
+    * earth horizon / terminator: :func:`~models.sensors.earth_sensor.earth_constraint`
+      channel 0 / 1 with ``vector`` = spacecraft -> Earth (Earth radii) and
+      ``extra`` = the Sun unit, r in s as above (horizon: Moore's
+      ``Delta t = (cos rho - e . o) / (e . do/dt)`` up to the sign convention
+      and the field radius);
+    * sun amplitude: ``r = k - S . o`` in cosine units, k = the calibration's
+      inverse at the raw amplitude ``target`` (unclipped, so that noise above
+      full scale keeps its information and its derivative).
+    """
+    from models.jaxconfig import jax, jnp
+    from models.sensors.earth_sensor import HORIZON, TERMINATOR, earth_constraint
+    from models.sensors.sun_sensor import calibration_gain, sun_constraint
+
+    if kind == KIND_SUN_AMPLITUDE:
+        def residual(params, t, vector, target, extra):
+            ratio = target / calibration_gain(params, t)
+            k = jnp.sign(ratio) * jnp.abs(ratio) ** (1.0 / params["sun_cal_exponent"])
+            return k - model.matrix(params, t)[0] @ vector
+
+        return residual
+    if kind == KIND_SUN_TIME:
+        g, channel = sun_constraint(model), 0
+    elif kind == KIND_EARTH_HORIZON:
+        g, channel = earth_horizon_constraint(model), HORIZON
+    elif kind == KIND_EARTH_TERMINATOR:
+        g, channel = earth_constraint(model), TERMINATOR
+    else:
+        raise ValueError(f"kind {kind} is not a sun/earth observation")
+
+    def residual(params, t, vector, target, extra):
+        p = {**params, "sun_unit": extra}
+        f = lambda tt: g(p, tt, vector, channel)  # noqa: E731
+        tk = t
+        for _ in range(newton_steps):
+            # forward-mode time derivative: under the parameter jacfwd a forward-over-forward graph
+            # compiles several times faster than value_and_grad's forward-over-reverse one
+            value, rate = jax.jvp(f, (tk,), (jnp.ones_like(tk),))
+            tk = tk - value / rate
+        return t - tk
+
+    return residual
+
+
+@lru_cache(maxsize=None)
+def earth_horizon_constraint(model=ExplorerSpin):
+    """Channel 0 of :func:`models.sensors.earth_sensor.earth_constraint` alone,
+    ``o . e - cos(rho + alpha)`` (that function evaluates both channels and
+    selects one; the terminator's 64-point circle would otherwise be traced,
+    compiled and run for every horizon row). Same signature."""
+    from models.jaxconfig import jnp
+
+    def g(params, t, d, channel):
+        M = model.matrix(params, t)
+        D = jnp.sqrt(d @ d)
+        rho = jnp.arcsin(1.0 / D)
+        return M[0] @ (d / D) - jnp.cos(rho + jnp.radians(params["earth_field_radius_deg"]))
+
+    g.__name__ = f"earth_horizon_constraint_{model.name}"
+    return g
+
+
+@lru_cache(maxsize=None)
+def _kernels_sun_earth(model, kind: int, newton_steps: int):
+    """As :func:`_kernels` for the rows of one sun/earth ``kind``: arguments
+    ``fixed, free, chain, t, vector, target, extra`` (``fixed`` and ``free``
+    dicts of scalars). The Jacobian is taken with respect to ``free`` and
+    ``chain`` only: the model has 17 parameters and the terminator row a
+    64-point circle, so differentiating the fixed ones would cost ~4x the
+    run time; jit compiles once per free set (the dict structure)."""
+    from models.jaxconfig import jax
+
+    row = _row_residual_sun_earth(model, kind, newton_steps)
+
+    def f(fixed, free, chain, t, vector, target, extra):
+        return row({**fixed, **free, **chain}, t, vector, target, extra)
+
+    def f_and_jac(*args):
+        return f(*args), jax.jacfwd(f, argnums=(1, 2))(*args)
+
+    axes = (None, None, 0, 0, 0, 0, 0)
+    return jax.jit(jax.vmap(f, in_axes=axes)), jax.jit(jax.vmap(f_and_jac, in_axes=axes))
+
+
 # ------------------------------------------------------------------ problem layout
 def _taylor_shift(values: Sequence[float], tau: float) -> np.ndarray:
     """Chain (c0, c1, ...) at time 0 -> the same polynomial's terms about time tau."""
@@ -333,8 +487,9 @@ class _Problem:
     def __init__(self, model, obs: Observations, params0: Mapping, free, joint: bool):
         self.model = model
         names = model_parameters(model)
-        full = {k: float(params0.get(k, model.defaults.get(k, 0.0))) for k in names}
-        missing = [k for k in names if k not in params0 and k not in model.defaults]
+        defaults = model_defaults(model)
+        full = {k: float(params0.get(k, defaults.get(k, 0.0))) for k in names}
+        missing = [k for k in names if k not in params0 and k not in defaults]
         if missing:
             raise KeyError(f"starting values missing for {', '.join(missing)}")
         unknown = [k for k in free if k not in names]
@@ -360,7 +515,9 @@ class _Problem:
         # reference times: mid time of each group, when the free terms of every chain are a prefix
         prefix_ok = all(all(c[i] in self.free for i in range(sum(k in self.free for k in c))) for c in self.chains)
         t_ref = np.zeros(self.n_groups)
-        if prefix_ok and len(obs):
+        # (sun/earth models: the slowly moving frame, calibration drift, nutation and roll phases are
+        # referred to the epoch through the row time, so their rows keep t about the epoch)
+        if prefix_ok and len(obs) and is_slit_model(model):
             for gi in range(self.n_groups):
                 tt = obs.t[self.group_of_row == gi]
                 t_ref[gi] = 0.5 * (tt.min() + tt.max()) if tt.size else 0.0
@@ -430,47 +587,74 @@ class _Problem:
 
 
 class _Evaluator:
-    """Residuals (s) and Jacobian (s per unit of each free parameter) for a problem."""
+    """Residuals (s; cosine on amplitude rows) and Jacobian (per unit of each free parameter).
+
+    Rows are evaluated in parts, one per kernel: all rows at once for the
+    slit scanner, one part per observation kind for sun/earth rows; each
+    part is padded to its own power-of-two bucket."""
 
     def __init__(self, problem: _Problem, obs: Observations, newton_steps: int = 1):
         from models.jaxconfig import jnp
 
         self.p = problem
         self.n = len(obs)
-        self.size = bucket_size(self.n)
         gr = problem.group_of_row
         t_rel = obs.t - problem.t_ref[gr]
-        self.rows = (jnp.asarray(pad_rows(t_rel, self.size)), jnp.asarray(pad_rows(obs.directions, self.size)),
-                     jnp.asarray(pad_rows(obs.slit - 1, self.size)), jnp.asarray(pad_rows(obs.target, self.size)))
-        self.group = pad_rows(gr, self.size)
-        self.f, self.fj = _kernels(problem.model, newton_steps)
+        self.parts = []
+        self.slit = is_slit_model(problem.model)
+        if self.slit:
+            idx = np.arange(self.n)
+            size = bucket_size(self.n)
+            rows = (jnp.asarray(pad_rows(t_rel, size)), jnp.asarray(pad_rows(obs.directions, size)),
+                    jnp.asarray(pad_rows(obs.slit - 1, size)), jnp.asarray(pad_rows(obs.target, size)))
+            self.parts.append((_kernels(problem.model, newton_steps), rows, pad_rows(gr, size), idx))
+            return
+        for kind in np.unique(obs.kind):
+            idx = np.flatnonzero(obs.kind == kind)
+            size = bucket_size(idx.size)
+            rows = tuple(jnp.asarray(pad_rows(a[idx], size))
+                         for a in (t_rel, obs.directions, obs.target, obs.extra))
+            self.parts.append((_kernels_sun_earth(problem.model, int(kind), newton_steps), rows,
+                               pad_rows(gr[idx], size), idx))
 
-    def _args(self, x):
+    def _args(self, x, part):
         from models.jaxconfig import jnp
 
+        _, rows, group, _ = part
         xs, chain = self.p.split(x)
-        per_row = chain[self.group]
+        per_row = chain[group]
         shared = {k: jnp.asarray(float(self.p.params0[k])) for k in self.p.shared_fixed}
-        shared.update({k: jnp.asarray(v) for k, v in xs.items()})
         chain_rows = {k: jnp.asarray(per_row[:, i]) for k, i in self.p.chain_index.items()}
-        return (shared, chain_rows) + self.rows
+        if not self.slit:
+            return (shared, {k: jnp.asarray(v) for k, v in xs.items()}, chain_rows) + rows
+        shared.update({k: jnp.asarray(v) for k, v in xs.items()})
+        return (shared, chain_rows) + rows
 
     def residuals(self, x) -> np.ndarray:
-        return np.asarray(self.f(*self._args(x)))[: self.n]
+        r = np.zeros(self.n)
+        for part in self.parts:
+            (f, _), _, _, idx = part
+            r[idx] = np.asarray(f(*self._args(x, part)))[: idx.size]
+        return r
 
     def residuals_and_jacobian(self, x):
-        r, (js, jc) = self.fj(*self._args(x))
         n = self.n
+        r = np.zeros(n)
         J = np.zeros((n, self.p.n_free))
-        for i, k in enumerate(self.p.shared_free):
-            J[:, i] = np.asarray(js[k])[:n]
-        gr = self.p.group_of_row
+        gr_all = self.p.group_of_row
         nc = len(self.p.chain_free)
         ns = len(self.p.shared_free)
-        rows = np.arange(n)
-        for j, k in enumerate(self.p.chain_free):
-            J[rows, ns + gr * nc + j] = np.asarray(jc[k])[:n]
-        return np.asarray(r)[:n], J
+        for part in self.parts:
+            (_, fj), _, _, idx = part
+            m = idx.size
+            rp, (js, jc) = fj(*self._args(x, part))
+            r[idx] = np.asarray(rp)[:m]
+            for i, k in enumerate(self.p.shared_free):
+                J[idx, i] = np.asarray(js[k])[:m]
+            gr = gr_all[idx]
+            for j, k in enumerate(self.p.chain_free):
+                J[idx, ns + gr * nc + j] = np.asarray(jc[k])[:m]
+        return r, J
 
 
 # ------------------------------------------------------------------ result
@@ -514,6 +698,11 @@ class BatchSolution:
     set_terms: list = field(default_factory=list)
     sigma_us: float = 30.0
     rejected: list = field(default_factory=list)   # [{row, set, source, slit, residual_us}]
+    # per row, natural units (s for time rows, cosine for amplitude rows) and kind (KIND_NAMES)
+    residual: np.ndarray | None = None
+    kind: np.ndarray | None = None
+    # {kind name: {"n_used", "rms", "unit", "sigma"}}; time kinds in ms, amplitudes in cosine units
+    rms_by_kind: dict = field(default_factory=dict)
 
 
 # ------------------------------------------------------------------ solver core
@@ -624,31 +813,46 @@ def solve(observations: Observations, params0: Mapping, free: Sequence[str], mod
         raise ValueError("no observations to solve")
     problem = _Problem(model, obs, params0, free, joint)
     sigma_s = float(sigma_us) * 1e-6
+    per_row = obs.sigma is not None
+    row_sigma = obs.sigma if per_row else np.full(len(obs), sigma_s)
+    if not is_slit_model(model) and not per_row:
+        raise ValueError(f"model {model.name}: sun/earth rows need Observations.sigma (s or cosine units per row)")
     x = problem.x0()
     used = np.ones(len(obs), dtype=bool)
     threshold = None
     total_iter = 0
     passes = 0
+    slit = is_slit_model(model)
+    full_ev = None if slit else _Evaluator(problem, obs, newton_steps)
     while True:
-        sub = obs.select(used)
-        sub_problem = problem if used.all() else _subproblem(problem, obs, used)
-        ev = _Evaluator(sub_problem, sub, newton_steps)
-        w = np.full(len(sub), 1.0 / sigma_s)
-        x, r_used, J, it, converged, reason = _gauss_newton(ev, x, w, max_iter, xtol, rcond)
+        if slit:
+            sub = obs.select(used)
+            sub_problem = problem if used.all() else _subproblem(problem, obs, used)
+            ev = _Evaluator(sub_problem, sub, newton_steps)
+            w = np.full(len(sub), 1.0 / sigma_s) if not per_row else 1.0 / row_sigma[used]
+            x, r_used, J, it, converged, reason = _gauss_newton(ev, x, w, max_iter, xtol, rcond)
+            full_ev = _Evaluator(problem, obs, newton_steps)
+            r_all = full_ev.residuals_and_jacobian(x)[0]  # same compiled kernel as the iterations
+        else:
+            # rejected rows keep their place with zero weight: the row buckets of the compiled
+            # kernels do not change between rejection passes
+            w_all = np.where(used, 1.0 / row_sigma, 0.0)
+            x, r_all, J_all, it, converged, reason = _gauss_newton(full_ev, x, w_all, max_iter, xtol, rcond)
+            J, w = J_all[used], w_all[used]
         total_iter += it
-        full_ev = _Evaluator(problem, obs, newton_steps)
-        r_all = full_ev.residuals_and_jacobian(x)[0]  # same compiled kernel as the iterations
         if reject_k is None or passes >= reject_passes:
             break
-        rms = float(np.sqrt(np.mean(r_all[used] ** 2)))
-        new_used = used & (np.abs(r_all) <= reject_k * rms)
+        z = r_all / row_sigma if per_row else r_all     # mixed units: reject on residual / sigma
+        rms = float(np.sqrt(np.mean(z[used] ** 2)))
+        new_used = used & (np.abs(z) <= reject_k * rms)
         passes += 1
         if new_used.sum() == used.sum():
             break
         threshold = reject_k * rms
         used = new_used
-    return _finish(problem, obs, x, r_all, used, J, w, sigma_s, threshold, total_iter, converged, reason, rcond,
-                   sigma_us)
+    threshold_w = None if threshold is None else (threshold if per_row else threshold / sigma_s)
+    return _finish(problem, obs, x, r_all, used, J, w, row_sigma, threshold_w, total_iter, converged, reason,
+                   rcond, sigma_us)
 
 
 def _subproblem(problem: _Problem, obs: Observations, used: np.ndarray) -> _Problem:
@@ -659,7 +863,8 @@ def _subproblem(problem: _Problem, obs: Observations, used: np.ndarray) -> _Prob
     return sub
 
 
-def _finish(problem, obs, x, r_all, used, J, w, sigma_s, threshold, iterations, converged, reason, rcond, sigma_us):
+def _finish(problem, obs, x, r_all, used, J, w, row_sigma, threshold_w, iterations, converged, reason, rcond,
+            sigma_us):
     A = w[:, None] * J
     D = np.linalg.norm(A, axis=0)
     zero_cols = D == 0
@@ -674,8 +879,8 @@ def _finish(problem, obs, x, r_all, used, J, w, sigma_s, threshold, iterations, 
     cov_apriori = T @ cov_internal @ T.T
     n_used = int(used.sum())
     dof = n_used - rank
-    r_w = r_all[used] / sigma_s
-    vf = _variance_factor(r_w, dof, None if threshold is None else threshold / sigma_s)
+    r_w = r_all[used] / row_sigma[used]
+    vf = _variance_factor(r_w, dof, threshold_w)
     cov = cov_apriori * vf
     warnings_out = []
     null = []
@@ -732,22 +937,49 @@ def _finish(problem, obs, x, r_all, used, J, w, sigma_s, threshold, iterations, 
         params["s0_deg"] = params["s0_deg"] % 360.0
         for e in set_terms:
             e["s0_deg"] = e["s0_deg"] % 360.0
-    used_sources = {}
-    for name, sl, u in zip(obs.source, obs.slit, used):
-        if u:
-            used_sources[(name, int(sl))] = used_sources.get((name, int(sl)), 0) + 1
-    identified = [{"source": s, "slit": sl, "n": n} for (s, sl), n in sorted(used_sources.items(), key=lambda kv: (-kv[1], kv[0]))]
+    slit_rows = is_slit_model(problem.model)
+    time_rows = np.isin(obs.kind, TIME_KINDS)
+    rms_by_kind = {}
+    if slit_rows:
+        used_sources = {}
+        for name, sl, u in zip(obs.source, obs.slit, used):
+            if u:
+                used_sources[(name, int(sl))] = used_sources.get((name, int(sl)), 0) + 1
+        identified = [{"source": s, "slit": sl, "n": n} for (s, sl), n in sorted(used_sources.items(), key=lambda kv: (-kv[1], kv[0]))]
+    else:
+        identified = []
+        for code, name in KIND_NAMES.items():
+            rows_k = (obs.kind == code)
+            if not rows_k.any():
+                continue
+            uk = rows_k & used
+            is_time = code in TIME_KINDS
+            scale = 1e3 if is_time else 1.0
+            rms_by_kind[name] = {"n": int(rows_k.sum()), "n_used": int(uk.sum()),
+                                 "rms": float(np.sqrt(np.mean(r_all[uk] ** 2)) * scale) if uk.any() else None,
+                                 "sigma": float(np.sqrt(np.mean(row_sigma[rows_k] ** 2)) * scale),
+                                 "unit": "ms" if is_time else "cosine"}
+            if code != KIND_SUN_AMPLITUDE:
+                identified.append({"source": {KIND_SUN_TIME: "Sun", KIND_EARTH_HORIZON: "Earth horizon",
+                                              KIND_EARTH_TERMINATOR: "Earth terminator"}.get(code, name),
+                                   "slit": 0, "n": int(uk.sum())})
+    residual_us = np.where(time_rows, r_all * 1e6, np.nan)
+    rms_time = float(np.sqrt(np.mean(r_all[used & time_rows] ** 2)) * 1e6) if (used & time_rows).any() else float("nan")
     rank_info = {"rank": rank, "n_free": problem.n_free, "deficient": bool(deficient), "condition_number": cond,
                  "rcond": rcond, "singular_values": [float(v) for v in s], "null_space": null}
     return BatchSolution(
         model=problem.model.name, frame=obs.frame, free=problem.free, labels=list(problem.labels),
         parameters=params, sigma=sigma, sigma_apriori=sigma_ap, covariance=cov, covariance_apriori=cov_apriori,
-        correlation=corr, residual_us=r_all * 1e6, used=used, rejected_rows=obs.row[~used],
-        rms_residual_us=float(np.sqrt(np.mean(r_all[used] ** 2)) * 1e6), n_used=n_used, n_pulses=int(obs.n_pulses),
+        correlation=corr, residual_us=residual_us, used=used, rejected_rows=obs.row[~used],
+        rms_residual_us=rms_time, n_used=n_used, n_pulses=int(obs.n_pulses),
         variance_factor=float(vf), iterations=int(iterations), converged=bool(converged), termination=reason,
         rank=rank_info, warnings=warnings_out, identified=identified, set_terms=set_terms, sigma_us=float(sigma_us),
         rejected=[{"row": int(obs.row[i]), "set": int(obs.set_id[i]), "source": obs.source[i], "slit": int(obs.slit[i]),
-                   "residual_us": float(r_all[i] * 1e6)} for i in np.flatnonzero(~used)])
+                   "residual_us": float(r_all[i] * 1e6)} if slit_rows else
+                  {"row": int(obs.row[i]), "set": int(obs.set_id[i]), "source": obs.source[i],
+                   "kind": KIND_NAMES[int(obs.kind[i])], "residual": float(r_all[i]),
+                   "residual_sigma": float(r_all[i] / row_sigma[i])} for i in np.flatnonzero(~used)],
+        residual=r_all, kind=obs.kind.copy(), rms_by_kind=rms_by_kind)
 
 
 def solve_per_set(observations: Observations, params0: Mapping, free: Sequence[str], **kwargs) -> dict:
@@ -789,7 +1021,7 @@ def cramer_rao(observations: Observations, params: Mapping, free: Sequence[str],
     ``sigma^2 (J^T J)^-1`` for Gaussian timing noise of ``sigma_us``.
     Returns ``({name: 1-sigma}, covariance, labels)``."""
     _, J, labels = residuals_and_jacobian(observations, params, free, model)
-    A = J / (sigma_us * 1e-6)
+    A = J / (sigma_us * 1e-6) if observations.sigma is None else J / observations.sigma[:, None]
     cov = np.linalg.inv(A.T @ A)
     return {k: float(np.sqrt(cov[i, i])) for i, k in enumerate(labels)}, cov, labels
 
@@ -807,11 +1039,21 @@ def format_summary(sol: BatchSolution, title: str = "batch solution") -> str:
             lines.append(f"  {k:14s} {v:16.8f}  {s_txt}")
         else:
             lines.append(f"  {k:14s} {v:16.8f}  (fixed)")
-    lines.append(f"  RMS residual {sol.rms_residual_us:.1f} us (a priori {sol.sigma_us:.1f} us, variance factor "
-                 f"{sol.variance_factor:.3f}); {sol.n_used} transits used of {sol.n_pulses} pulses")
+    if sol.rms_by_kind:
+        for name, e in sol.rms_by_kind.items():
+            rms_txt = "-" if e["rms"] is None else f"{e['rms']:.4g}"
+            lines.append(f"  {name:16s} RMS {rms_txt} {e['unit']} (a priori {e['sigma']:.4g} {e['unit']}); "
+                         f"{e['n_used']} used of {e['n']}")
+        lines.append(f"  variance factor {sol.variance_factor:.3f}; {sol.n_used} observations used")
+    else:
+        lines.append(f"  RMS residual {sol.rms_residual_us:.1f} us (a priori {sol.sigma_us:.1f} us, variance factor "
+                     f"{sol.variance_factor:.3f}); {sol.n_used} transits used of {sol.n_pulses} pulses")
     stars = sorted({d["source"] for d in sol.identified})
-    lines.append(f"  sources used ({len(stars)}): {', '.join(stars)}")
-    lines.append(f"  rejected transits: {len(sol.rejected_rows)}"
+    if sol.rms_by_kind:
+        lines.append("  " + ", ".join(f"{d['source']}: {d['n']}" for d in sol.identified))
+    else:
+        lines.append(f"  sources used ({len(stars)}): {', '.join(stars)}")
+    lines.append(f"  rejected {'observations' if sol.rms_by_kind else 'transits'}: {len(sol.rejected_rows)}"
                  + (f" (tape rows {', '.join(str(int(r)) for r in sol.rejected_rows[:12])}"
                     + (" ..." if len(sol.rejected_rows) > 12 else "") + ")" if len(sol.rejected_rows) else ""))
     for w in sol.warnings:

@@ -126,6 +126,9 @@ def cmd_solve(args) -> int:
 
     tape = read_tape(args.tape)
     config = load_config(args.config)
+    if config.sensor.type == "sun-earth":
+        from filters.cmd_solve_sun_earth import run as run_sun_earth
+        return run_sun_earth(args, config, tape)
     model = model_by_name(args.model)
     names = batch.model_parameters(model)
     free = [f.strip() for f in args.free.split(",") if f.strip()] if args.free else list(config.solve.free)

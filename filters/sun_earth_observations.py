@@ -1,0 +1,390 @@
+"""Moore's observations from a sun/earth tape, and the Appendix IV solution (seed 000).
+
+A ``spintrack-tape/1`` of Explorer XI carries ``sun`` rows (the solar
+transit time and the spike's raw ``amplitude``) and ``earth_in`` /
+``earth_out`` rows (the edges of the earth-sensor pulse). Appendix IV,
+"Observations": each spike gives two independent data, the time of solar
+transit and the amplitude ("it is essential to recognize these data as
+independent and to treat them separately"); each edge is a "time of
+horizon crossing" -- or of a terminator crossing, which Moore does not
+model; here the earth edge is assigned to one of the two channels of
+:func:`models.sensors.earth_sensor.earth_constraint`.
+
+Geometry per row ("Examination": "the time is also used to determine the
+direction of the center of the earth, or the direction of the sun"):
+
+* the Sun: DE421 (skyfield, offline) apparent geocentric position on a
+  600 s grid, interpolated linearly (error < 1e-8 rad) and seen from the
+  spacecraft (parallax, ~10 arcsec);
+* the spacecraft -> Earth vector in Earth radii from the ``[orbit]``
+  elements (:func:`models.explorer_orbit.earth_vector_er`, Appendix I).
+
+Horizon or terminator: first decided at the starting attitude, then again
+at each converged solution, until the decision no longer changes
+(:func:`classify_earth_edges`): a horizon reading is valid when the limb
+point the field touches is sunlit, a terminator reading when the field
+overlaps the disk; among the valid channels the smaller time residual
+wins.
+
+Initial approximation (Appendix IV, "Input": "an initial approximation
+must be obtained by the direct solutions described in Appendices II and
+III"): the spin rate from the spike spacing, the axis from
+:func:`filters.moore_direct.solve_rotations` over rotations spread over
+the first part of the tape, the azimuth origin from the first spike
+(:func:`initial_approximation`).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from filters import batch
+from filters.errors import InputError
+from models.attitude_explorer import ExplorerSpin
+
+SUN_GRID_S = 600.0
+DIRECT_WINDOW_S = 3000.0        # rotations for the direct solution: the first 50 min (about half an orbit)
+DIRECT_MAX_ROTATIONS = 40
+MAX_CLASSIFICATION_PASSES = 6
+ROBUST_K, ROBUST_PASSES = 3.0, 6   # rejection in the classification passes
+# Convergence: steps below 1e-3 sigma. The terminator residual (a maximum over a 64-point circle refined
+# by a parabola) is only piecewise smooth at the ~1 us level, 2e-4 of a 5 ms edge sigma; batch's 1e-8
+# sigma (made for ATS-III's smooth slit residuals) is not reachable.
+XTOL_SUN_EARTH = 1e-3
+
+
+@dataclass
+class SunEarthTape:
+    """The usable rows of a sun/earth tape with their geometry (S1 = ``frame``)."""
+
+    epoch: str
+    frame: str
+    t_sun: np.ndarray               # (Ns,) s after the epoch
+    amplitude: np.ndarray           # (Ns,) raw units, NaN where absent
+    sun_at_spike: np.ndarray        # (Ns, 3)
+    row_sun: np.ndarray             # tape rows of the spikes
+    t_earth: np.ndarray             # (Ne,)
+    earth_kind: np.ndarray          # "earth_in" / "earth_out"
+    earth_vector: np.ndarray        # (Ne, 3) spacecraft -> Earth, Earth radii
+    sun_at_edge: np.ndarray         # (Ne, 3)
+    row_earth: np.ndarray
+    set_sun: np.ndarray
+    set_earth: np.ndarray
+    n_rows: int
+    skipped: dict = field(default_factory=dict)
+
+
+def _rotation_for(config, epoch):
+    if config.frame != "mean-of-date":
+        return None
+    from models.ephemeris import mean_of_date_rotation
+    from models.timescales import time_from_utc
+
+    return np.asarray(mean_of_date_rotation(time_from_utc(epoch)))
+
+
+def sun_units(epoch: str, t_s, orbit, rotation=None) -> np.ndarray:
+    """(N, 3) apparent Sun direction from the spacecraft at ``t_s`` (s after ``epoch``).
+
+    DE421 geocentric apparent Sun every :data:`SUN_GRID_S` seconds,
+    linear interpolation of its position vector, minus the spacecraft's
+    GCRS position (:func:`models.explorer_orbit.position_km`)."""
+    from models import ephemeris as eph
+    from models.explorer_orbit import position_km
+    from models.timescales import time_from_utc
+
+    t = np.atleast_1d(np.asarray(t_s, dtype=float))
+    if t.size == 0:
+        return np.zeros((0, 3))
+    lo, hi = float(t.min()), float(t.max())
+    grid = np.arange(lo - SUN_GRID_S, hi + 2 * SUN_GRID_S, SUN_GRID_S)
+    unit, dist = eph.apparent_body("sun", time_from_utc(epoch, grid))
+    vec = np.atleast_2d(unit) * np.asarray(dist).reshape(-1, 1)
+    sun_km = np.stack([np.interp(t, grid, vec[:, i]) for i in range(3)], axis=-1)
+    rel = sun_km - position_km(orbit, t)
+    out = rel / np.linalg.norm(rel, axis=-1, keepdims=True)
+    if rotation is not None:
+        out = out @ np.asarray(rotation).T
+    return out
+
+
+def read_sun_earth_tape(tape, config) -> SunEarthTape:
+    """Geometry of every ``sun`` / ``earth_in`` / ``earth_out`` row (others are counted in ``skipped``)."""
+    from models.explorer_orbit import earth_vector_er
+
+    if config.sensor.type != "sun-earth":
+        raise InputError(config.path, None, "a sun/earth solution needs [sensor] type = \"sun-earth\"")
+    orbit = (config.orbit if config.orbit is not None else _default_orbit()).orbit()
+    kind = np.asarray(tape.kind)
+    is_sun = kind == "sun"
+    is_earth = (kind == "earth_in") | (kind == "earth_out")
+    skipped = {}
+    for k in np.unique(kind[~(is_sun | is_earth)]):
+        skipped[str(k)] = int(np.sum(kind == k))
+    if not is_sun.any():
+        raise InputError(getattr(tape, "path", "<tape>"), None, "no sun rows on the tape")
+    rot = _rotation_for(config, tape.epoch)
+    t_all = np.asarray(tape.t, dtype=float)
+    need = is_sun | is_earth
+    sun_all = np.zeros((len(tape), 3))
+    sun_all[need] = sun_units(tape.epoch, t_all[need], orbit, rot)
+    d = earth_vector_er(orbit, t_all[is_earth]) if is_earth.any() else np.zeros((0, 3))
+    if rot is not None and d.size:
+        d = d @ rot.T
+    return SunEarthTape(
+        epoch=tape.epoch, frame=config.frame, t_sun=t_all[is_sun], amplitude=np.asarray(tape.amplitude)[is_sun],
+        sun_at_spike=sun_all[is_sun], row_sun=np.flatnonzero(is_sun), t_earth=t_all[is_earth],
+        earth_kind=kind[is_earth].astype(str), earth_vector=d, sun_at_edge=sun_all[is_earth],
+        row_earth=np.flatnonzero(is_earth), set_sun=np.asarray(tape.set_id)[is_sun],
+        set_earth=np.asarray(tape.set_id)[is_earth], n_rows=len(tape), skipped=skipped)
+
+
+def _default_orbit():
+    from filters.config import OrbitConfig
+
+    return OrbitConfig()
+
+
+def sensor_parameters(config) -> dict:
+    """The sun calibration and earth field radius of the configuration (problem parameters)."""
+    s = config.sensor
+    return {"sun_gain": s.sun_gain, "sun_gain_drift_per_day": s.sun_gain_drift_per_day,
+            "sun_cal_exponent": s.sun_cal_exponent, "earth_field_radius_deg": s.earth_field_radius_deg}
+
+
+def build_observations(data: SunEarthTape, config, earth_channels=None, use_amplitudes: bool = True):
+    """:class:`filters.batch.Observations` for Appendix IV: per spike a sun-time row
+    (sigma ``sun_sigma_ms``) and, if the amplitude is present, an amplitude row
+    (sigma ``amplitude_sigma`` in cosine units); per edge a horizon or terminator
+    row (``earth_channels``: 0/1 per edge, default all horizon; sigma ``earth_sigma_ms``)."""
+    from models.sensors.earth_sensor import TERMINATOR
+
+    s = config.sensor
+    ns, ne = data.t_sun.size, data.t_earth.size
+    ch = np.zeros(ne, dtype=np.int64) if earth_channels is None else np.asarray(earth_channels, dtype=np.int64)
+    amp_ok = np.isfinite(data.amplitude) & use_amplitudes
+    ia = np.flatnonzero(amp_ok)
+    t = np.concatenate([data.t_sun, data.t_sun[ia], data.t_earth])
+    vec = np.concatenate([data.sun_at_spike, data.sun_at_spike[ia], data.earth_vector])
+    kind = np.concatenate([np.full(ns, batch.KIND_SUN_TIME), np.full(ia.size, batch.KIND_SUN_AMPLITUDE),
+                           np.where(ch == TERMINATOR, batch.KIND_EARTH_TERMINATOR, batch.KIND_EARTH_HORIZON)])
+    sigma = np.concatenate([np.full(ns, s.sun_sigma_ms * 1e-3), np.full(ia.size, s.amplitude_sigma),
+                            np.full(ne, s.earth_sigma_ms * 1e-3)])
+    target = np.concatenate([np.zeros(ns), data.amplitude[ia], np.zeros(ne)])
+    extra = np.concatenate([np.zeros((ns + ia.size, 3)), data.sun_at_edge])
+    rows = np.concatenate([data.row_sun, data.row_sun[ia], data.row_earth])
+    sets = np.concatenate([data.set_sun, data.set_sun[ia], data.set_earth])
+    source = ["Sun"] * (ns + ia.size) + [("Earth terminator" if c == TERMINATOR else "Earth horizon") for c in ch]
+    order = np.argsort(t, kind="stable")
+    return batch.Observations(t=t[order], directions=vec[order], slit=np.zeros(t.size, dtype=np.int64),
+                              set_id=sets[order], source=[source[i] for i in order], row=rows[order],
+                              target=target[order], frame=data.frame, n_pulses=data.n_rows, skipped=dict(data.skipped),
+                              kind=kind[order], sigma=sigma[order], extra=extra[order])
+
+
+def earth_channel_residuals(params, data: SunEarthTape, model=ExplorerSpin) -> np.ndarray:
+    """(Ne, 2) time residuals (s, observed - computed) of every edge in the horizon
+    and terminator channels at ``params`` (the solver's own kernels)."""
+    from models.jaxconfig import jnp
+    from models.sensors.base import bucket_size, pad_rows
+
+    n = data.t_earth.size
+    out = np.zeros((n, 2))
+    if n == 0:
+        return out
+    names = batch.model_parameters(model)
+    defaults = batch.model_defaults(model)
+    shared = {k: jnp.asarray(float(params.get(k, defaults.get(k, 0.0)))) for k in names}
+    size = bucket_size(n)
+    rows = tuple(jnp.asarray(pad_rows(a, size)) for a in (data.t_earth, data.earth_vector, np.zeros(n),
+                                                            data.sun_at_edge))
+    for col, kind in enumerate((batch.KIND_EARTH_HORIZON, batch.KIND_EARTH_TERMINATOR)):
+        f, _ = batch._kernels_sun_earth(model, kind, 1)
+        out[:, col] = np.asarray(f(shared, {}, {}, *rows))[:n]
+    return out
+
+
+def _valid_channels(params, data: SunEarthTape, model=ExplorerSpin):
+    """(horizon_ok, terminator_ok) per edge at the observed times.
+
+    Horizon: the limb point the field touches first (the field-edge point
+    nearest the Earth's centre, its tangent point X = -d + D (u . e) u) is
+    lit, X . S > 0 (as :func:`models.sensors.earth_sensor.limb_contact_sunlit`,
+    with a Sun per row). Terminator: the field overlaps the disk,
+    o . e > cos(rho + alpha)."""
+    p = {**batch.model_defaults(model), **{k: float(v) for k, v in params.items()}}
+    from models.jaxconfig import jnp
+
+    t = data.t_earth
+    o = np.asarray(model.matrix({k: jnp.asarray(v) for k, v in p.items()}, t))[:, 0, :]
+    d = data.earth_vector
+    D = np.linalg.norm(d, axis=-1, keepdims=True)
+    e = d / D
+    w = e - np.sum(e * o, axis=-1, keepdims=True) * o
+    w /= np.linalg.norm(w, axis=-1, keepdims=True)
+    a = np.radians(p["earth_field_radius_deg"])
+    u = np.cos(a) * o + np.sin(a) * w
+    X = -d + D * np.sum(u * e, axis=-1, keepdims=True) * u
+    horizon_ok = np.sum(X * data.sun_at_edge, axis=-1) > 0.0
+    rho = np.arcsin(1.0 / D[:, 0])
+    terminator_ok = np.sum(o * e, axis=-1) > np.cos(rho + a)
+    return horizon_ok, terminator_ok
+
+
+def classify_earth_edges(params, data: SunEarthTape, model=ExplorerSpin):
+    """Horizon (0) or terminator (1) per edge (Appendix IV's horizon-vs-terminator question).
+
+    Among the channels valid at ``params`` (:func:`_valid_channels`) the one
+    with the smaller |time residual|; an edge valid in neither takes the
+    smaller residual. Returns ``(channel, residuals_s (Ne, 2))``."""
+    r = earth_channel_residuals(params, data, model)
+    if r.shape[0] == 0:
+        return np.zeros(0, dtype=np.int64), r
+    h_ok, t_ok = _valid_channels(params, data, model)
+    cost = np.abs(r)
+    cost = np.where(~np.isfinite(cost), np.inf, cost)
+    valid = np.stack([h_ok, t_ok], axis=-1)
+    penal = np.where(valid, cost, np.inf)
+    none = ~valid.any(axis=1)
+    penal[none] = cost[none]
+    return np.argmin(penal, axis=1).astype(np.int64), r
+
+
+# ------------------------------------------------------------------ initial approximation
+def spin_rate_from_spikes(t_sun) -> float:
+    """Spin rate (deg/s) from the spike spacing: the median spacing gives the period,
+    then the number of turns over the whole span refines it."""
+    t = np.sort(np.asarray(t_sun, dtype=float))
+    if t.size < 2:
+        raise ValueError("need two sun spikes for the spin rate")
+    dt = np.diff(t)
+    period = float(np.median(dt[dt > 1e-3]))
+    one = dt[np.abs(dt - period) < 0.25 * period]
+    period = float(np.mean(one)) if one.size else period
+    turns = np.round((t - t[0]) / period)
+    if t[-1] > t[0] and turns[-1] >= 1:
+        # least-squares slope of spike time on turn number
+        A = np.vstack([turns, np.ones_like(turns)]).T
+        period = float(np.linalg.lstsq(A, t, rcond=None)[0][0])
+    return 360.0 / period
+
+
+@dataclass
+class InitialApproximation:
+    params: dict
+    axis: np.ndarray
+    direct: object          # filters.moore_direct.MultiRotationSolution
+    n_rotations: int
+    spin_rate_deg_s: float
+
+
+def initial_approximation(data: SunEarthTape, config, window_s: float = DIRECT_WINDOW_S,
+                          max_rotations: int = DIRECT_MAX_ROTATIONS) -> InitialApproximation:
+    """Appendix III direct solution over rotations spread over the first ``window_s``
+    seconds -> xi1, xi2; spin rate from the spikes; s0 from the first spike
+    (module docstring). Precession, nutation and roll start at zero."""
+    from filters.moore_direct import rotation_data_from_events, solve_rotations
+    from models.frames import H_matrix, xi_from_axis
+    from models.jaxconfig import jnp
+    from models.sensors.sun_sensor import cos_from_amplitude
+
+    rate = spin_rate_from_spikes(data.t_sun)
+    cal = {k: jnp.asarray(v) for k, v in sensor_parameters(config).items()}
+    t0 = float(min(data.t_sun.min(), data.t_earth.min() if data.t_earth.size else np.inf))
+    sel_s = np.isfinite(data.amplitude) & (data.t_sun <= t0 + window_s)
+    sel_e = data.t_earth <= t0 + window_s + 360.0 / rate
+    te = data.t_earth[sel_e]
+    de = data.earth_vector[sel_e]
+    ts, ss = data.t_sun, data.sun_at_spike
+
+    def sun_at(t):
+        i = int(np.argmin(np.abs(ts - t)))
+        return ss[i]
+
+    def earth_at(t):
+        return np.array([np.interp(t, te, de[:, i]) for i in range(3)])
+
+    rots = rotation_data_from_events(
+        {"t": data.t_sun[sel_s], "amplitude": data.amplitude[sel_s]},
+        {"t": te, "kind": data.earth_kind[sel_e]}, rate, sun_at, earth_at,
+        lambda t, A: float(cos_from_amplitude(cal, t, A)),
+        field_radius_deg=config.sensor.earth_field_radius_deg)
+    if not rots:
+        raise InputError("<tape>", None, "no rotation with a sun spike followed by a complete earth pulse: "
+                                         "no direct solution (Appendix III) for the initial approximation")
+    if len(rots) > max_rotations:
+        rots = [rots[i] for i in np.unique(np.linspace(0, len(rots) - 1, max_rotations).round().astype(int))]
+    ms = solve_rotations(rots)
+    axis = np.asarray(ms.axis, dtype=float)
+    xi1, xi2 = (float(v) for v in xi_from_axis(axis))
+    # s0: at the first spike the Sun is in the fan, at the telescope's azimuth in the spin frame
+    u = np.asarray(H_matrix(xi1, xi2)) @ data.sun_at_spike[0]
+    az = float(np.degrees(np.arctan2(u[1], u[0])))
+    s0 = (az - rate * float(data.t_sun[0])) % 360.0
+    params = dict(ExplorerSpin.defaults)
+    params.update(xi1_deg=xi1, xi2_deg=xi2, s0_deg=s0, sdot_deg_s=rate)
+    params.update(sensor_parameters(config))
+    return InitialApproximation(params=params, axis=axis, direct=ms, n_rotations=len(rots), spin_rate_deg_s=rate)
+
+
+# ------------------------------------------------------------------ the solution
+@dataclass
+class SunEarthSolution:
+    solution: object                 # filters.batch.BatchSolution
+    channels: np.ndarray             # final horizon (0) / terminator (1) per edge
+    classification_passes: int
+    changed_per_pass: list
+    n_terminator: int
+    n_horizon: int
+    initial: dict
+    observations: object             # the final batch.Observations
+    stable: bool = True              # the final solution classifies every edge as used
+
+
+def solve_tape(data: SunEarthTape, config, params0=None, free=None, reject_k: float | None = 2.0,
+               max_passes: int = MAX_CLASSIFICATION_PASSES, use_amplitudes: bool = True,
+               model=ExplorerSpin, xtol: float = XTOL_SUN_EARTH, **solve_kw) -> SunEarthSolution:
+    """Appendix IV: iterative weighted least squares with the horizon/terminator decision.
+
+    ``params0``: starting values (default :func:`initial_approximation`).
+    Edges are classified at the start; then, until no edge changes (at most
+    ``max_passes``): a robust solve (rejection beyond :data:`ROBUST_K` x the
+    RMS of residual/sigma, repeated :data:`ROBUST_PASSES` times, so that an
+    edge put in the wrong channel -- a residual of up to a second -- cannot
+    pull the fit to a false minimum) and a re-classification at its
+    solution. The final solve takes every row with the final channels and
+    the caller's ``reject_k`` (None: no rejection)."""
+    if params0 is None:
+        params0 = initial_approximation(data, config).params
+    params = {**batch.model_defaults(model), **sensor_parameters(config), **dict(params0)}
+    free = list(config.solve.free) if free is None else list(free)
+    channels, _ = classify_earth_edges(params, data, model)
+    changed = []
+    passes = 0
+    for passes in range(1, max_passes + 1):
+        obs = build_observations(data, config, channels, use_amplitudes)
+        # the classification passes use the horizon edges only: the terminator residual is only piecewise
+        # smooth (a maximum over the field's edge circle) and, near the limb-terminator junction, has
+        # false local minima that hold the fit ~0.1 deg from the truth; horizon + sun rows have none
+        obs = obs.select(obs.kind != batch.KIND_EARTH_TERMINATOR)
+        sol = batch.solve(obs, params, free, model=model, reject_k=ROBUST_K, reject_passes=ROBUST_PASSES,
+                          xtol=xtol, **solve_kw)
+        params = dict(sol.parameters)
+        new, _ = classify_earth_edges(params, data, model)
+        n_changed = int(np.sum(new != channels))
+        changed.append(n_changed)
+        channels = new
+        if n_changed == 0:
+            break
+    obs = build_observations(data, config, channels, use_amplitudes)
+    sol = batch.solve(obs, params, free, model=model, reject_k=reject_k, xtol=xtol, **solve_kw)
+    final, _ = classify_earth_edges(sol.parameters, data, model)
+    stable = bool(np.all(final == channels))
+    if not stable:
+        sol.warnings.append(f"horizon/terminator decision not stable: {int(np.sum(final != channels))} edge(s) "
+                            f"change channel at the final solution")
+    n_term = int(np.sum(channels == 1))
+    return SunEarthSolution(solution=sol, channels=channels, classification_passes=passes, changed_per_pass=changed,
+                            n_terminator=n_term, n_horizon=int(channels.size - n_term), initial=dict(params0),
+                            observations=obs, stable=stable)
