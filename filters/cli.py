@@ -102,17 +102,31 @@ def cmd_scenarios(args) -> int:
 
     for name in list_scenarios():
         sc = load_scenario(name)
-        print(f"{name:14s} {sc.description}")
+        print(f"{name:16s} {sc.description}")
     return EXIT_OK
 
 
-def _simulate(scenario_name, seed, sets=None, noise_rate=None, progress_label=None, quiet=False):
+def _is_explorer(scenario) -> bool:
+    return getattr(scenario, "kind", "slit-scanner") == "explorer"
+
+
+def _simulate(scenario_name, seed, sets=None, noise_rate=None, progress_label=None, quiet=False,
+              allow_explorer=True):
     import dataclasses
 
     from filters.scenarios import load_scenario
     from models.simulator import simulate
 
     scenario = load_scenario(scenario_name)
+    if _is_explorer(scenario):
+        if not allow_explorer:
+            raise UsageError(f"scenario {scenario.name!r} is an Explorer XI (sun-earth) scenario; "
+                             "this command runs slit-scanner scenarios only")
+        if noise_rate is not None:
+            raise UsageError("--noise-rate applies to slit-scanner scenarios (an Explorer XI record has no noise pulses)")
+        from models.simulator_explorer import simulate_explorer as simulate_fn
+    else:
+        simulate_fn = simulate
     changes = {}
     if sets is not None:
         if sets <= 0:
@@ -127,20 +141,23 @@ def _simulate(scenario_name, seed, sets=None, noise_rate=None, progress_label=No
     from filters.progress import stage
 
     with stage(progress_label or f"simulating {scenario.name}", total=scenario.n_sets, quiet=quiet) as advance:
-        sim = simulate(scenario, seed, progress=lambda done, total: advance(1))
+        sim = simulate_fn(scenario, seed, progress=lambda done, total: advance(1))
     return scenario, sim
 
 
 def simulation_to_tape(scenario, sim):
     from filters.tape import TAPE_FORMAT, Tape
 
-    metadata = {"format": TAPE_FORMAT, "epoch": sim.epoch, "spacecraft": "ATS-3", "sensor": "slit-scanner",
+    spacecraft, sensor = ("Explorer XI", "sun-earth") if _is_explorer(scenario) else ("ATS-3", "slit-scanner")
+    metadata = {"format": TAPE_FORMAT, "epoch": sim.epoch, "spacecraft": spacecraft, "sensor": sensor,
                 "scenario": scenario.name, "config": scenario.config}
     return Tape(epoch=sim.epoch, metadata=metadata, set_id=sim.set_id, t=sim.t, kind=sim.kind,
                 width=sim.width, amplitude=sim.amplitude)
 
 
 def truth_document(sim) -> dict:
+    if hasattr(sim, "truth_document"):          # Explorer XI: rows carry the event and its amplitude
+        return sim.truth_document()
     doc = dict(sim.truth)
     doc["rows"] = [{"source": s, "slit": (int(sl) if sl else None), "t_true": (None if t != t else float(t))}
                    for s, sl, t in zip(sim.source, sim.slit, sim.t_true)]
@@ -159,6 +176,11 @@ def cmd_simulate(args) -> int:
     from filters.atomic import write_text
     from filters.tape import format_scat_tape, format_tape
 
+    if args.scat:
+        from filters.scenarios import load_scenario
+
+        if _is_explorer(load_scenario(args.scenario)):
+            raise UsageError("--scat: the legacy SCAT format holds slit-scanner pulses, not earth-sensor edges")
     scenario, sim = _simulate(args.scenario, args.seed, args.sets, args.noise_rate, quiet=args.quiet)
     tape = simulation_to_tape(scenario, sim)
     # Format every output first, so that a failure writes none of them.
@@ -170,10 +192,34 @@ def cmd_simulate(args) -> int:
     for path, text in outputs:
         write_text(path, text)
     if not args.quiet:
-        from filters.tape_summary import summarize, format_summary
+        if _is_explorer(scenario):
+            print(format_explorer_summary(sim), file=sys.stderr)
+        else:
+            from filters.tape_summary import summarize, format_summary
 
-        print(format_summary(summarize(sim), scenario), file=sys.stderr)
+            print(format_summary(summarize(sim), scenario), file=sys.stderr)
     return EXIT_OK
+
+
+def format_explorer_summary(sim) -> str:
+    """A few lines on a simulated Explorer XI record (what the tape holds)."""
+    import numpy as np
+
+    truth = sim.truth
+    sets = truth["sets"]
+    source = np.asarray(sim.source, dtype=object)
+    n_sun = int(np.sum(sim.kind == "sun"))
+    n_hor, n_term = int(np.sum(source == "Earth horizon")), int(np.sum(source == "Earth terminator"))
+    night = sum(1 for s in sets if s["earth_edges"] == 0)
+    p, c = truth["parameters"], truth["counts"]
+    return "\n".join([
+        f"{truth['scenario']}: {len(sets)} data sets, {len(sim)} rows "
+        f"(sun {n_sun}, earth edges {n_hor + n_term}: horizon {n_hor}, terminator {n_term})",
+        f"  angular momentum ra {p['ra_deg']:.3f} dec {p['dec_deg']:.3f} deg, precession "
+        f"{truth['precession_deg_day']:g} deg/day, spin {truth['spin_rpm']:g} rpm ({truth['spin_period_s']:g} s)",
+        f"  sets without earth pulses (night side or Earth off the sweep): {night}; dropped {c['dropped']}, "
+        f"unresolved twilight edges removed {c['twilight_edges_removed']}",
+    ])
 
 
 def cmd_demo(args) -> int:
@@ -188,7 +234,8 @@ def cmd_demo(args) -> int:
     out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     print(f"spintrack demo: scenario {args.scenario}, seed {args.seed}, output in {out}/")
-    scenario, sim = _simulate(args.scenario, args.seed, sets=args.sets, progress_label=f"simulate {args.scenario}")
+    scenario, sim = _simulate(args.scenario, args.seed, sets=args.sets, progress_label=f"simulate {args.scenario}",
+                              allow_explorer=False)
     tape = simulation_to_tape(scenario, sim)
     tape_path, truth_path, scat_path = out / "tape.csv", out / "truth.json", out / "tape.scat"
     from filters.atomic import write_text

@@ -5,6 +5,12 @@ config, data-set layout, noise), ``[attitude]`` (the truth, fixed-axis and
 slit parameters, with its ``frame``), and optional ``[sensor]``,
 ``[detection]``, ``[sun]``, ``[moon]`` and ``[[timing_bias]]``; see
 docs/formats.md. Unknown keys are refused (file, line, key).
+
+``[scenario] kind = "explorer"`` selects an Explorer XI sun/earth-sensor
+scenario (Moore 1960) instead: sections ``[scenario]``, ``[attitude]``
+(angular momentum, precession, spin, optional nutation and roll),
+``[sensor]``, ``[calibration]``, ``[noise]`` and an optional ``[orbit]``
+(else the configuration's ``[orbit]``); see docs/explorer11.md.
 """
 from __future__ import annotations
 
@@ -94,7 +100,9 @@ def _section(path, text, raw, section, spec, required=()):
 
 
 def load_scenario(name_or_path):
-    """Read a scenario into a :class:`models.simulator.Scenario`."""
+    """Read a scenario: a :class:`models.simulator.Scenario` (ATS-III slit
+    scanner), or a :class:`models.simulator_explorer.ExplorerScenario` when
+    ``[scenario] kind = "explorer"``."""
     from models.sensors.slit_scanner import SlitScanner
     from models.simulator import BODY_NAMES, DetectionModel, Scenario
     from filters.tape import parse_epoch
@@ -105,6 +113,14 @@ def load_scenario(name_or_path):
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise InputError(path, None, f"not valid TOML: {exc}") from None
+    kind = raw.get("scenario", {}).get("kind", "slit-scanner") if isinstance(raw.get("scenario"), dict) else None
+    if kind == "explorer":
+        return _load_explorer(path, text, raw)
+    if kind not in (None, "slit-scanner"):
+        raise InputError(path, _line_of(text, "scenario", "kind"),
+                         f"[scenario] kind must be {' or '.join(map(repr, SCENARIO_KINDS))}, not {kind!r}")
+    if isinstance(raw.get("scenario"), dict):
+        raw["scenario"].pop("kind", None)
     known = {"scenario", "attitude", "sensor", "detection", "sun", "moon", "timing_bias"}
     for key in raw:
         if key not in known:
@@ -161,3 +177,82 @@ def load_scenario(name_or_path):
     valid = {f.name for f in fields(Scenario)}
     assert set(kwargs) <= valid, set(kwargs) - valid
     return Scenario(**kwargs)
+
+
+# ----------------------------------------------------------------- Explorer XI (Moore 1960)
+SCENARIO_KINDS = ("slit-scanner", "explorer")
+EXPLORER_SCENARIO_KEYS = {"kind": str, "name": str, "description": str, "epoch": str, "config": str,
+                          "n_sets": int, "rotations_per_set": int, "set_interval_s": float}
+EXPLORER_ATTITUDE_KEYS = ("ra_deg", "dec_deg", "precession_deg_day", "precession_direction_deg", "spin_rpm",
+                          "s0_deg", "nutation_deg", "nutation_phase_deg", "nutation_rate_deg_s", "roll_deg",
+                          "roll_amplitude_deg", "roll_rate_deg_s", "roll_phase_deg")
+EXPLORER_SENSOR_KEYS = ("sun_fan_length_deg", "sun_fan_width_deg", "earth_field_radius_deg")
+EXPLORER_CALIBRATION_KEYS = ("sun_gain", "sun_gain_drift_per_day", "sun_cal_exponent")
+EXPLORER_NOISE_KEYS = ("sun_sigma_ms", "earth_sigma_ms", "terminator_sigma_ms", "amplitude_sigma",
+                       "dropout_probability", "min_pulse_ms")
+EXPLORER_ORBIT_KEYS = {"perigee_height_km": float, "apogee_height_km": float, "inclination_deg": float,
+                       "raan_deg": float, "argp_deg": float, "mean_anomaly_deg": float, "use_j2": bool}
+
+
+def _load_explorer(path, text, raw):
+    """An Explorer XI scenario (``[scenario] kind = "explorer"``), docs/explorer11.md."""
+    from filters.config import OrbitConfig, load_config
+    from filters.tape import parse_epoch
+    from models.simulator_explorer import ExplorerScenario
+
+    known = {"scenario", "attitude", "sensor", "calibration", "noise", "orbit"}
+    for key in raw:
+        if key not in known:
+            raise InputError(path, _line_of(text, key, None) or _line_of(text, None, key), f"unknown section {key!r}")
+    sc = _section(path, text, raw, "scenario", EXPLORER_SCENARIO_KEYS, required=("name", "description", "epoch"))
+    sc.pop("kind")
+    try:
+        parse_epoch(sc["epoch"])
+    except ValueError as exc:
+        raise InputError(path, _line_of(text, "scenario", "epoch"), f"bad epoch: {exc}") from None
+    att = _section(path, text, raw, "attitude", {k: float for k in EXPLORER_ATTITUDE_KEYS},
+                   required=("ra_deg", "dec_deg"))
+    sensor = _section(path, text, raw, "sensor", {k: float for k in EXPLORER_SENSOR_KEYS})
+    calibration = _section(path, text, raw, "calibration", {k: float for k in EXPLORER_CALIBRATION_KEYS})
+    noise = _section(path, text, raw, "noise", {k: float for k in EXPLORER_NOISE_KEYS})
+    orbit_keys = _section(path, text, raw, "orbit", EXPLORER_ORBIT_KEYS)
+
+    def refuse(section, key, reason):
+        raise InputError(path, _line_of(text, section, key), f"[{section}] {key} {reason}")
+
+    if not -90.0 <= att["dec_deg"] <= 90.0:
+        refuse("attitude", "dec_deg", "must be within [-90, 90]")
+    if att.get("spin_rpm", 10.0) <= 0.0:
+        refuse("attitude", "spin_rpm", "must be positive")
+    for key in ("sun_fan_length_deg", "sun_fan_width_deg", "earth_field_radius_deg"):
+        if key in sensor and sensor[key] <= 0.0:
+            refuse("sensor", key, "must be positive")
+    if calibration.get("sun_gain", 1.0) <= 0.0:
+        refuse("calibration", "sun_gain", "must be positive")
+    if calibration.get("sun_cal_exponent", 1.0) <= 0.0:
+        refuse("calibration", "sun_cal_exponent", "must be positive")
+    for key, value in noise.items():
+        if value < 0.0:
+            refuse("noise", key, "must be >= 0")
+    if noise.get("dropout_probability", 0.0) >= 1.0:
+        refuse("noise", "dropout_probability", "must be < 1")
+    config_name = sc.get("config", "sensors/explorer11.toml")
+    config_path = data_dir() / config_name
+    if orbit_keys.keys() != EXPLORER_ORBIT_KEYS.keys():
+        config = load_config(config_path) if config_path.exists() else None
+        base = config.orbit if config is not None and config.orbit is not None else None
+        if base is None and not orbit_keys:
+            raise InputError(path, _line_of(text, "scenario", "config"),
+                             f"no [orbit] here and none in the configuration {config_name!r}")
+        base = base or OrbitConfig()
+        orbit_keys = {**{k: getattr(base, k) for k in EXPLORER_ORBIT_KEYS}, **orbit_keys}
+    orbit_config = OrbitConfig(**orbit_keys)
+    if not 0.0 <= orbit_config.perigee_height_km <= orbit_config.apogee_height_km:
+        raise InputError(path, _line_of(text, "orbit", "perigee_height_km"),
+                         "[orbit] needs 0 <= perigee_height_km <= apogee_height_km")
+    scenario = ExplorerScenario(orbit=orbit_config.orbit(), **sc, **att, **sensor, **calibration, **noise)
+    if scenario.set_interval_s < scenario.rotations_per_set * scenario.spin_period_s():
+        raise InputError(path, _line_of(text, "scenario", "set_interval_s"),
+                         f"[scenario] set_interval_s ({scenario.set_interval_s} s) is shorter than a data set "
+                         f"({scenario.rotations_per_set} rotations of {scenario.spin_period_s():g} s)")
+    return scenario
