@@ -1,0 +1,778 @@
+"""Compiled whole-tape engine for the sequential EKF and UKF (issue 5, speed).
+
+The same filter as :class:`filters.sequential.Filter` (state, process noise, gate, clutter test,
+look-ahead association, Joseph update, filterpy's sigma points), run over a whole tape with the
+per-pulse recursion compiled by ``jax.lax.scan`` instead of a Python loop:
+
+1. **Acquisition** as the :class:`~filters.sequential.Tracker` does it (identification + batch solve
+   of the first data set, or ``initial=``; the tracker's ``_start`` builds the filter, the tracked
+   sources and their detection prior).
+2. **Sky**: the apparent directions of the tracked sources only, at the data sets' nominal mid times
+   (:class:`~filters.sequential.Sky`'s definition), computed at nodes at most :data:`NODE_S` apart and
+   interpolated linearly: the orbital aberration (3.07 km/s, 2.1 arcsec) turns once a day, so the
+   interpolation error is below ``2.1 arcsec (2 pi 600 s / 86400 s)^2 / 8 = 5e-4 arcsec``.
+3. **Per data set** (a contiguous run of one set's rows): the candidate transits of every tracked
+   (source, slit) over the set from the current estimate -- the closed-form crossing azimuths
+   (:meth:`SlitScanner.crossing_azimuths_deg`, exact for the fixed axis) and the inverted cubic azimuth,
+   in numpy -- and, per pulse, the :data:`K_CANDIDATES` nearest of them (``searchsorted``); nothing
+   within 50 ms: noise.
+4. **The recursion** (one compiled ``lax.scan`` step per pulse, chunks of :data:`CHUNK` pulses): for
+   each candidate the batch residual ``r = g / (dg/dt)`` at the pulse time and its gradient (jax
+   autodiff of :func:`filters.sequential.transit_residual`: the EKF is linearised at its current
+   estimate, no GENTIME table to re-linearise), ``S = H P H^T + R``, the association window
+   ``max(window_min, 6 sqrt(S))``, the chi-square gate, the score ``-NIS/2 - log(S)/2 + log P_D``,
+   used transits excluded, the clutter likelihood-ratio test against the running clutter count,
+   the look-ahead hold (the best pulse of a gate wins; a pulse past the gate or for another transit
+   commits it), then the EKF Joseph update or the UKF update (filterpy's Merwe weights, computed once;
+   sigma points through the full residual; NIS re-checked). Noise never updates the state. At the
+   end of each set the held association is committed (a sentinel step).
+5. **Divergence** as the tracker's tests, on the set's outputs in numpy (windowed NIS every 10
+   updates, starvation, association rate); the set is cut at the first failing pulse, the segment
+   closed and the tracker's acquisition restarts on the rest of the set.
+
+The history (priors and posteriors per update), ``Update`` records, NIS and the final state land in
+an ordinary :class:`~filters.sequential.Filter`, so :func:`filters.sequential.result_of` (RTS smoother,
+consistency block) works unchanged. Settings the compiled step does not implement
+(``lookahead=False``, spin-acceleration process noise) fall back to the per-pulse engine.
+"""
+from __future__ import annotations
+
+import math
+from typing import Sequence
+
+import numpy as np
+
+from filters import sequential as sq
+
+K_CANDIDATES = 4          # nearest predicted transits examined per pulse
+MAX_ITERATIONS = 8        # fixed-point iterations per data set (associations and linearisation)
+NODE_S = 600.0            # sky directions: interpolation nodes at most this far apart
+NEAR_S = 0.05             # nothing predicted within this of a pulse: noise (as the per-pulse filter)
+
+
+# ------------------------------------------------------------------ sky
+def set_directions(sky: "sq.Sky", keep: np.ndarray, set_times: dict) -> dict:
+    """``{set_id: (len(keep), 3)}`` apparent directions (S1, rotated like :meth:`Sky.directions`) of
+    the tracked sources at each set's nominal time, from nodes at most :data:`NODE_S` apart
+    (linear interpolation, renormalised; error below 5e-4 arcsec, module docstring)."""
+    from skyfield.api import Star
+
+    from models import ephemeris as eph
+    from models.timescales import time_from_utc
+
+    keep = np.asarray(keep, dtype=int)
+    sids = sorted(set_times)
+    times = np.array([float(set_times[s]) for s in sids])
+    lo, hi = float(times.min()), float(times.max())
+    n_nodes = 1 if hi - lo <= 0 else int(math.ceil((hi - lo) / NODE_S)) + 1
+    nodes = np.linspace(lo, hi, n_nodes) if n_nodes > 1 else np.array([lo])
+    n_star = len(sky.star_names)
+    star_idx = keep[keep < n_star]
+    planet_idx = keep[keep >= n_star] - n_star
+    sc = sky.config.spacecraft
+    tm = time_from_utc(sky.epoch, nodes)
+    pos, vel = eph.spacecraft_geostationary(tm, sc.longitude_deg, sc.latitude_deg)
+    out_nodes = np.zeros((n_nodes, keep.size, 3))
+    col = {int(k): j for j, k in enumerate(keep)}
+    if star_idx.size:
+        st = sky.sky
+        sub = Star(ra_hours=np.atleast_1d(st.ra.hours)[star_idx], dec_degrees=np.atleast_1d(st.dec.degrees)[star_idx],
+                   ra_mas_per_year=np.atleast_1d(st.ra_mas_per_year)[star_idx],
+                   dec_mas_per_year=np.atleast_1d(st.dec_mas_per_year)[star_idx],
+                   parallax_mas=np.atleast_1d(st.parallax_mas)[star_idx], epoch=st.epoch)
+        cols = [col[int(k)] for k in star_idx]
+        for i in range(n_nodes):
+            d = np.atleast_2d(eph.apparent_star_directions(sub, time_from_utc(sky.epoch, nodes[i]), pos[i], vel[i]))
+            out_nodes[i, cols] = d
+    for p in planet_idx:
+        unit, _ = eph.apparent_body(sky.planets[int(p)], tm, pos, vel)
+        out_nodes[:, col[int(p) + n_star]] = np.atleast_2d(unit)
+    if sky.rotation is not None:
+        out_nodes = out_nodes @ np.asarray(sky.rotation, dtype=float).T
+    out = {}
+    for s, t in zip(sids, times):
+        if n_nodes == 1:
+            d = out_nodes[0]
+        else:
+            j = min(int(np.searchsorted(nodes, t, side="right")) - 1, n_nodes - 2)
+            w = (t - nodes[j]) / (nodes[j + 1] - nodes[j])
+            d = (1.0 - w) * out_nodes[j] + w * out_nodes[j + 1]
+            d = d / np.linalg.norm(d, axis=1, keepdims=True)
+        out[s] = d
+    return out
+
+
+# ------------------------------------------------------------------ candidate transits
+def crossing_azimuths_deg(sensor, params: dict, directions: np.ndarray):
+    """:meth:`SlitScanner.crossing_azimuths_deg` in numpy (the same closed form, without jax's per-operation
+    dispatch): ``(s_deg (N, 3), visible (N, 3))``, the spin azimuth at which each source crosses each slit
+    (root nearest the optical axis) and whether it is inside the field."""
+    d = math.pi / 180.0
+    x1, x2 = float(params["xi1_deg"]) * d, float(params["xi2_deg"]) * d
+    c1, s1, c2, s2 = math.cos(x1), math.sin(x1), math.cos(x2), math.sin(x2)
+    H = np.array([[c2, s1 * s2, -c1 * s2], [0.0, c1, s1], [s2, -s1 * c2, c1 * c2]])
+    u = np.atleast_2d(directions) @ H.T
+    z = np.arccos(np.clip(u[:, 2], -1.0, 1.0))[:, None]
+    a = np.arctan2(u[:, 1], u[:, 0])[:, None]
+    sg = float(params["sigma_deg"]) * d
+    g, e = float(params["gamma_deg"]), float(params["epsilon_deg"])
+    rho = np.radians(np.array([e + g, e, e - g]))[None, :]
+    A = -np.sin(rho) * math.cos(sg) * np.sin(z)
+    B = np.cos(rho) * np.sin(z)
+    C = np.sin(rho) * math.sin(sg) * np.cos(z)
+    amp = np.hypot(A, B)
+    ratio = -C / np.where(amp > 0, amp, 1.0)
+    solvable = np.abs(ratio) <= 1.0
+    base = np.arctan2(B, A)
+    delta = np.arccos(np.clip(ratio, -1.0, 1.0))
+    # optical axis in S4 (slit_scanner.optical_axis_s4): cos(off) B2[2] - sin(off) B2[0], B2 = B(sigma, eps)
+    er = e * d
+    cs, ss, cr, sr = math.cos(sg), math.sin(sg), math.cos(er), math.sin(er)
+    off = math.radians(sensor.optical_axis_offset_deg)
+    axis = math.cos(off) * np.array([ss, 0.0, cs]) - math.sin(off) * np.array([cr * cs, sr, -cr * ss])
+    best_phi = np.zeros_like(A)
+    best_cos = np.full_like(A, -2.0)
+    for sign in (1.0, -1.0):
+        phi = base + sign * delta
+        cosang = np.sin(z) * np.cos(phi) * axis[0] + np.sin(z) * np.sin(phi) * axis[1] + np.cos(z) * axis[2]
+        better = cosang > best_cos
+        best_phi = np.where(better, phi, best_phi)
+        best_cos = np.where(better, cosang, best_cos)
+    off_axis = np.degrees(np.arccos(np.clip(best_cos, -1.0, 1.0)))
+    s = np.degrees(a - best_phi) % 360.0
+    return s, solvable & (off_axis <= sensor.field_halfwidth_deg)
+
+
+def predict_candidates(sensor, params: dict, chain: np.ndarray, directions: np.ndarray, tau_a: float,
+                       tau_b: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Predicted transits ``(tau, source, slit)`` (tau relative to the chain's reference time, sorted)
+    of every visible (source, slit) in ``[tau_a, tau_b]``: closed-form crossing azimuths of the fixed
+    axis plus ``360 k``, times by Newton on the cubic azimuth ``chain`` (4 terms about the reference)."""
+    s_cross, visible = crossing_azimuths_deg(sensor, params, directions)
+    rows, cols = np.nonzero(visible)
+    if rows.size == 0:
+        z = np.zeros(0, dtype=np.int64)
+        return np.zeros(0), z, z
+    c = chain
+    poly = lambda tau: c[0] + c[1] * tau + c[2] * tau * tau / 2.0 + c[3] * tau ** 3 / 6.0  # noqa: E731
+    rate = lambda tau: c[1] + c[2] * tau + c[3] * tau * tau / 2.0  # noqa: E731
+    s_lo, s_hi = poly(tau_a), poly(tau_b)
+    target0 = s_cross[rows, cols]
+    k_lo = np.ceil((s_lo - target0) / 360.0)
+    k_hi = np.floor((s_hi - target0) / 360.0)
+    counts = np.maximum(k_hi - k_lo + 1, 0).astype(int)
+    rep = np.repeat(np.arange(rows.size), counts)
+    k = k_lo[rep] + (np.arange(rep.size) - np.repeat(np.cumsum(counts) - counts, counts))
+    target = target0[rep] + 360.0 * k
+    tt = tau_a + (target - s_lo) / rate(0.5 * (tau_a + tau_b))
+    for _ in range(5):
+        tt = tt - (poly(tt) - target) / rate(tt)
+    order = np.argsort(tt, kind="stable")
+    return tt[order], rows[rep][order].astype(np.int64), (cols[rep][order] + 1).astype(np.int64)
+
+
+# ------------------------------------------------------------------ the compiled pieces
+_KERNELS: dict = {}
+
+
+def _lin_kernel(n: int, free_cols: tuple):
+    """jit of ``(qfix, x, tau (M,), dirs (M, 3), slit (M,)) -> (r (M,), dr/dx (M, n))``: the batch residual
+    and its gradient over the free parameters (reverse-mode jax autodiff of :func:`sq.transit_residual`)."""
+    key = ("lin", n, free_cols)
+    if key not in _KERNELS:
+        from models.jaxconfig import jax, jnp
+
+        cols = jnp.array(free_cols)
+
+        def residual(x, qfix, tau, d, slit):
+            return sq.transit_residual(jnp, qfix.at[cols].set(x), tau, d, slit)
+
+        _KERNELS[key] = jax.jit(jax.vmap(jax.value_and_grad(residual), in_axes=(0, None, 0, 0, 0)))
+    return _KERNELS[key]
+
+
+def linearise(n, free_cols, qfix, x, tau, dirs, slit):
+    """Residuals and gradients at ``x`` (one state per row) for rows (padded to a power-of-two bucket:
+    few compilations)."""
+    from models.sensors.base import bucket_size, pad_rows
+
+    m = tau.shape[0]
+    size = bucket_size(max(m, 1), 1024)
+    r, J = _lin_kernel(n, free_cols)(pad_rows(x, size), qfix, pad_rows(tau, size), pad_rows(dirs, size),
+                                     pad_rows(slit, size))
+    return np.array(r[:m]), np.array(J[:m])
+
+
+def _kf_kernel(n: int):
+    """jit of the Kalman filter over given scalar measurements ``z = H dx + v`` (``v ~ N(0, R)``), with the
+    random-walk prior ``P + diag(q dt)`` before each: ``jax.lax.scan``, Joseph form, symmetrised -- the
+    per-pulse filter's update once the associations and the measurement rows are known."""
+    key = ("kf", n)
+    if key not in _KERNELS:
+        from models.jaxconfig import jax, jnp
+
+        eye = jnp.eye(n)
+
+        def step(carry, inp):
+            dx, P, q = carry
+            H, z, R, dt = inp
+            Pp = P + jnp.diag(q * dt)
+            PH = Pp @ H
+            S = H @ PH + R
+            K = PH / S
+            A = eye - K[:, None] * H[None, :]
+            Pn = A @ Pp @ A.T + R * K[:, None] * K[None, :]
+            Pn = 0.5 * (Pn + Pn.T)
+            dxn = dx + K * (z - H @ dx)
+            return (dxn, Pn, q), (dx, Pp, dxn, Pn)
+
+        @jax.jit
+        def run(P0, q, H, z, R, dt):
+            _, out = jax.lax.scan(step, (jnp.zeros(n), P0, q), (H, z, R, dt), unroll=4)
+            return out
+
+        _KERNELS[key] = run
+    return _KERNELS[key]
+
+
+def kalman_over(P0, qdiag, H, z, R, dt):
+    """``(dx_prior, P_prior, dx_post, P_post)`` per measurement (:func:`_kf_kernel`; rows padded to a
+    power-of-two bucket with measurements of infinite variance)."""
+    from models.sensors.base import bucket_size
+
+    m = z.shape[0]
+    size = bucket_size(max(m, 1), 256)
+    pad = size - m
+    if pad:
+        H = np.concatenate([H, np.zeros((pad, H.shape[1]))])
+        z = np.concatenate([z, np.zeros(pad)])
+        R = np.concatenate([R, np.full(pad, 1e300)])
+        dt = np.concatenate([dt, np.zeros(pad)])
+    out = _kf_kernel(P0.shape[0])(P0, qdiag, H, z, R, dt)
+    return tuple(np.asarray(o)[:m] for o in out)
+
+
+def inv_spd(M: np.ndarray) -> np.ndarray:
+    """Inverses of a stack ``(..., n, n)`` of symmetric positive definite matrices, vectorised over the
+    stack (Gauss-Jordan on the unit-diagonal equilibrated matrix ``D M D``, ``D = diag(M)^-1/2``; no
+    pivoting is needed for a positive definite matrix). numpy's batched ``inv`` loops over the stack in
+    LAPACK, ~3 us per 7 x 7 matrix; this costs a few dozen whole-stack operations."""
+    d = 1.0 / np.sqrt(np.diagonal(M, axis1=-2, axis2=-1))
+    A = M * d[..., :, None] * d[..., None, :]
+    n = A.shape[-1]
+    X = np.broadcast_to(np.eye(n), A.shape).copy()
+    A = A.copy()
+    for k in range(n):
+        piv = 1.0 / A[..., k, k]
+        A[..., k, :] *= piv[..., None]
+        X[..., k, :] *= piv[..., None]
+        col = A[..., :, k].copy()
+        col[..., k] = 0.0
+        A -= col[..., :, None] * A[..., k, None, :]
+        X -= col[..., :, None] * X[..., k, None, :]
+    X = X * d[..., :, None] * d[..., None, :]
+    return 0.5 * (X + np.swapaxes(X, -1, -2))
+
+
+def cholesky_lower(M: np.ndarray) -> np.ndarray:
+    """Lower Cholesky factors of a stack of positive definite matrices, vectorised over the stack
+    (the same factor as ``np.linalg.cholesky``)."""
+    n = M.shape[-1]
+    Lo = np.zeros_like(M)
+    for j in range(n):
+        s = M[..., j, j] - np.sum(Lo[..., j, :j] ** 2, axis=-1)
+        Lo[..., j, j] = np.sqrt(s)
+        if j + 1 < n:
+            Lo[..., j + 1:, j] = (M[..., j + 1:, j] - np.einsum("...ik,...k->...i", Lo[..., j + 1:, :j],
+                                                                  Lo[..., j, :j])) / Lo[..., j, j, None]
+    return Lo
+
+
+class SetPass:
+    """The filter over one data set's pulses, batched over the pulses (numpy), iterated to the fixed
+    point of the per-pulse filter: each pulse's association (gate, window, score, clutter test, best
+    pulse of a transit's gate) is decided with the prior of the per-pulse recursion at its time, and each
+    prior follows from the associations before it.
+
+    Given the associations, the recursion in information form is a cumulative sum: ``Lambda_k =
+    Lambda_0 + sum H_j^T H_j / R_j``, ``eta_k = sum H_j^T z_j / R_j`` (``z_j``, ``H_j``: the batch residual
+    linearised at the pulse's prior, the EKF; or the UKF's statistical linearisation, ``H = Pxz^T P^-1``,
+    ``R_eff = S - H P H^T`` from filterpy's sigma points through the full residual: the same gain,
+    update and ``S`` as the UKF). The random-walk process noise ``Q dt`` between updates enters to first
+    order, ``Lambda^- = Lambda - Lambda Q dt Lambda`` (relative error ``(Q dt / P)^2``, below 1e-9 per
+    update here) with the ``Lambda`` of a first pass without it (error of the order of the square of
+    the set's total ``Q / P``, a few 1e-4 of the variance over a set at the default axis noise)."""
+
+    def __init__(self, f, x0, P0, t_last, t, cand, qfix, t_ref, free_cols, lin_fn):
+        self.f = f
+        self.n = f.layout.n
+        self.x0, self.P0, self.t_last = x0, P0, float(t_last)
+        self.t = t
+        self.c = cand
+        self.qfix, self.t_ref, self.free_cols = qfix, t_ref, free_cols
+        self.lin_fn = lin_fn
+        self.qdiag = f._qdiag
+        N, K = cand["cid"].shape
+        self.N, self.K = N, K
+        self.lin_x = np.broadcast_to(x0, (N, self.n)).copy()
+        self.r, self.J = self._linearise(np.arange(N))
+
+    def _linearise(self, rows):
+        K, n = self.K, self.n
+        x = np.repeat(self.lin_x[rows], K, axis=0)
+        r, J = self.lin_fn(n, self.free_cols, self.qfix, x, np.repeat(self.t[rows] - self.t_ref, K),
+                           self.c["dirs"][rows].reshape(-1, 3), self.c["slit"][rows].reshape(-1))
+        return r.reshape(-1, K), J.reshape(-1, K, n)
+
+    # ------------------------------------------------------------------
+    def decide(self, xp, Pp, ncl_before, first_win, limit):
+        """The best gated candidate of every pulse under the priors ``(xp, Pp)`` (per pulse): window, gate,
+        score, transits used before (``first_win[cid] < limit``), clutter test with the clutter counts
+        ``ncl_before``. Returns ``(valid, kb, cid, score, y, S)``."""
+        f, c = self.f, self.c
+        s = f.settings
+        ar = np.arange(self.N)
+        y = self.r + np.einsum("nkj,nj->nk", self.J, xp - self.lin_x)
+        PH = np.einsum("nkj,nji->nki", self.J, Pp)
+        S = np.einsum("nki,nki->nk", PH, self.J) + f.R
+        w = np.maximum(s.window_min_s, 6.0 * np.sqrt(S[ar, c["k0"]]))
+        nis = y * y / S
+        ok = (c["valid"] & (np.abs(y) <= w[:, None]) & (nis <= f.gate)
+              & ~(first_win[c["cid"]] < limit[:, None]))
+        score = -0.5 * nis - 0.5 * np.log(S) + c["logp"]
+        kb = np.argmax(np.where(ok, np.maximum(score, -1e300), -np.inf), axis=1)
+        has = ok[ar, kb]
+        sb, Sb = score[ar, kb], S[ar, kb]
+        if s.clutter_test:
+            rate = (ncl_before + 1.0) / np.maximum(self.t - f._t_first, 1.0)
+            has &= ~((Sb < 4.0 * f.R) & (sb - f._log_2pi <= np.log(rate)))
+        return has, kb, c["cid"][ar, kb], sb, y[ar, kb], Sb
+
+    def associate(self, W, res, deadline, ncl_before, n_c):
+        """Associations of every pulse given the previous iteration's winners ``W`` (their filter output
+        ``res`` and gate deadlines): the per-pulse filter's rules -- a pulse inside the gate of the last
+        association, still held, is first compared under the prior without it (same transit: the better
+        pulse wins; nothing: noise; another transit: the held one commits and the pulse is associated
+        under the prior with it); transits committed before are used; one pulse per transit."""
+        N = self.N
+        ar = np.arange(N)
+        m1 = np.searchsorted(W, ar, side="left") - 1             # last winner strictly before each pulse
+        xs = np.concatenate([self.x0[None], res["x_post"]])
+        Ps = np.concatenate([self.P0[None], res["P_post"]])
+        ts = np.concatenate([[self.t_last], self.t[W]])
+        eye = np.eye(self.n)[None]
+        q = self.qdiag[None, :, None] * eye
+
+        def prior(m):
+            return xs[m + 1], Ps[m + 1] + q * np.abs(self.t - ts[m + 1])[:, None, None]
+
+        first_win = np.full(max(n_c, 1), N + 1, dtype=np.int64)
+        cid_w = res.get("cid", np.zeros(0, dtype=np.int64))
+        first_win[cid_w] = W
+        v1, k1, c1, s1, y1, S1 = self.decide(*prior(m1), ncl_before, first_win, ar)
+        if W.size == 0:
+            return v1, k1, c1, s1, y1, S1
+        has_j = m1 >= 0
+        j = np.where(has_j, W[np.maximum(m1, 0)], -1)
+        cj = np.where(has_j, cid_w[np.maximum(m1, 0)], -1)
+        candp = has_j & (self.t <= deadline[np.maximum(m1, 0)])
+        v0, k0, c0, s0, y0, S0 = self.decide(*prior(np.maximum(m1 - 1, -1)), ncl_before, first_win,
+                                             np.where(has_j, j, ar))
+        flag = candp & v0 & (c0 != cj)
+        cf = np.cumsum(flag)
+        pend = candp & ((cf - flag) - cf[np.maximum(j, 0)] == 0)
+        use0 = pend & (~v0 | (c0 == cj))
+        pick = lambda u, v: np.where(use0, u, v)  # noqa: E731
+        return pick(v0, v1), pick(k0, k1), pick(c0, c1), pick(s0, s1), pick(y0, y1), pick(S0, S1)
+
+    @staticmethod
+    def winners(valid, cid, score):
+        """One pulse per transit: the best score (ties: the earlier pulse)."""
+        win = np.zeros(valid.size, dtype=bool)
+        i = np.flatnonzero(valid)
+        if i.size:
+            cb = cid[i]
+            order = np.lexsort((i, -score[i], cb))
+            first = np.concatenate([[True], cb[order][1:] != cb[order][:-1]])
+            win[i[order[first]]] = True
+        return win
+
+    def filter(self, win, kb, ukf_priors=None):
+        """Posteriors after each associated pulse (information form); per-pulse priors; UKF NIS."""
+        f = self.f
+        n = self.n
+        idx = np.flatnonzero(win)
+        A = idx.size
+        x0, P0 = self.x0, self.P0
+        out = {"idx": idx}
+        if A == 0:
+            out.update(x_post=np.zeros((0, n)), P_post=np.zeros((0, n, n)), x_prior=np.zeros((0, n)),
+                       P_prior=np.zeros((0, n, n)), y=np.zeros(0), S=np.zeros(0), ok=np.zeros(0, dtype=bool))
+            return out
+        tj = self.t[idx]
+        dt = np.diff(np.concatenate([[self.t_last], tj]))
+        H = self.J[idx, kb[idx]]                                           # (A, n): d residual / dx
+        # measurement (EKF): r0 + H (x - lin) = noise  ->  H dx = H (lin - x0) - r0, dx = x - x0
+        z = np.einsum("an,an->a", H, self.lin_x[idx] - x0) - self.r[idx, kb[idx]]
+        Reff = np.full(A, f.R)
+        nis_u = None
+        if ukf_priors is not None:
+            H, z, Reff, y_u, S_u = self._ukf_linearisation(idx, kb, *ukf_priors)
+            nis_u = y_u * y_u / S_u
+        dx_prior, P_prior, dx_post, P_post = kalman_over(P0, self.qdiag, H, z, Reff, np.abs(dt))
+        x_post = x0 + dx_post
+        x_prior = x0 + dx_prior
+        if ukf_priors is None:
+            y = self.r[idx, kb[idx]] + np.einsum("an,an->a", H, x_prior - self.lin_x[idx])
+            S = np.einsum("ai,aij,aj->a", H, P_prior, H) + f.R
+        else:
+            y, S = y_u, S_u
+        out.update(x_post=x_post, P_post=P_post, x_prior=x_prior, P_prior=P_prior, y=y, S=S,
+                   ok=np.ones(A, dtype=bool) if nis_u is None else nis_u <= f.gate)
+        return out
+
+    def priors(self, res):
+        """The per-pulse filter's prior at every pulse: the posterior of the last associated pulse before
+        it (or the set's initial state) plus ``Q dt``."""
+        idx = res["idx"]
+        m = np.searchsorted(idx, np.arange(self.N), side="left") - 1       # last association strictly before
+        xs = np.concatenate([self.x0[None], res["x_post"]])
+        Ps = np.concatenate([self.P0[None], res["P_post"]])
+        ts = np.concatenate([[self.t_last], self.t[idx]])
+        dt = self.t - ts[m + 1]
+        xp = xs[m + 1]
+        Pp = Ps[m + 1] + self.qdiag[None, :, None] * np.eye(self.n)[None] * np.abs(dt)[:, None, None]
+        return xp, Pp
+
+    def _ukf_linearisation(self, idx, kb, xp, Pp):
+        """filterpy's sigma points (Merwe weights) of each associated pulse's prior through the full
+        residual: innovation ``y``, ``S``, and the equivalent linear measurement ``(H, z, R_eff)``."""
+        f = self.f
+        n = self.n
+        L = f.layout
+        Wm, Wc = f.points.Wm, f.points.Wc
+        P = Pp[idx]
+        x = xp[idx]
+        U = np.swapaxes(cholesky_lower(f._lambda_n * P), 1, 2)     # rows: sigma offsets
+        sig = np.concatenate([x[:, None, :], x[:, None, :] + U, x[:, None, :] - U], axis=1)   # (A, 2n+1, n)
+        q = [None] * 9
+        for i in range(9):
+            q[i] = self.qfix[i]
+        for j, col in enumerate(self.free_cols):
+            q[col] = sig[:, :, j]
+        d = self.c["dirs"][idx, kb[idx]][:, None, :]
+        sl = self.c["slit"][idx, kb[idx]][:, None]
+        zs = -sq.transit_residual(np, q, (self.t[idx] - self.t_ref)[:, None], d, sl)   # (A, 2n+1)
+        zp = zs @ Wm
+        dz = zs - zp[:, None]
+        S = (dz * dz) @ Wc + f.R
+        Pxz = np.einsum("s,as,asi->ai", Wc, dz, sig - x[:, None, :])
+        # statistical linearisation: z = -zp' with H = Pxz^T P^-1 (predicted transit offset -r = -H dx ...)
+        Hm = -np.einsum("aij,aj->ai", inv_spd(P), Pxz)                   # d residual / dx (sign of the EKF's J)
+        Reff = S - np.einsum("ai,aij,aj->a", Hm, P, Hm)
+        y = -zp
+        # innovation y = z - H dx_prior  ->  z = y + H (x_prior - x0) in the EKF's convention r + H dx = noise
+        z = -y + np.einsum("an,an->a", Hm, x - self.x0)
+        return Hm, z, np.maximum(Reff, 1e-6 * f.R), y, S
+
+
+# ------------------------------------------------------------------ driver
+class _Run:
+    """The scan engine over one tape: acquisition and divergence through a :class:`sq.Tracker`."""
+
+    def __init__(self, tape, tracker: "sq.Tracker"):
+        self.tape = tape
+        self.tr = tracker
+        self.t = np.asarray(tape.t, dtype=float)
+        self.sid = np.asarray(tape.set_id, dtype=np.int64)
+        self.is_pulse = np.asarray(tape.kind) == "pulse"
+        n = self.t.size
+        # contiguous runs of one data set
+        brk = np.flatnonzero(np.diff(self.sid) != 0) + 1
+        self.run_start = np.concatenate([[0], brk]).astype(int)
+        self.run_end = np.concatenate([brk, [n]]).astype(int)
+        self.dirs = None
+
+    def run_of(self, i):
+        j = int(np.searchsorted(self.run_start, i, side="right")) - 1
+        return int(self.run_start[j]), int(self.run_end[j])
+
+    def acquire(self, a: int, b: int) -> bool:
+        """The tracker's acquisition on rows ``[a, b)`` (identification + batch), without its replay."""
+        from filters.tape import Tape
+
+        tr, tape = self.tr, self.tape
+        rows = np.arange(a, b)
+        if rows.size == 0:
+            return False
+        sub = Tape(epoch=tape.epoch, metadata={"format": "spintrack-tape/1", "epoch": tape.epoch},
+                   set_id=self.sid[rows].tolist(), t=self.t[rows].tolist(), kind=np.asarray(tape.kind)[rows].tolist(),
+                   width=np.asarray(tape.width, dtype=float)[rows].tolist(), amplitude=np.full(rows.size, np.nan))
+        result, info = (tr.initializer(sub, rows) if tr.initializer else (None, {"status": "no initializer"}))
+        if result is None:
+            tr._event(event="acquisition failed", t=float(self.t[a]), set=int(self.sid[a]),
+                      reason=info.get("status", "?"))
+            return False
+        params, cov = result
+        tr._start(params, cov, float(self.t[a]),
+                  f"identification + batch of set {int(self.sid[a])} ({info.get('status')})",
+                  info.get("sources"), info.get("counts"))
+        self.dirs = None
+        return True
+
+    def directions(self, set_id):
+        if self.dirs is None:
+            f = self.tr.filter
+            sdot = f.spin_rate_deg_s
+            times = {int(s): self.tr.first_t[int(s)] + 12.5 * 360.0 / sdot for s in np.unique(self.sid)}
+            self.dirs = set_directions(self.tr.sky, self.tr.segments[-1].keep, times)
+        return self.dirs[int(set_id)]
+
+    # ------------------------------------------------------------------
+    def track(self, a: int, b: int) -> int | None:
+        """Track rows ``[a, b)`` (one data set's run); returns the row of a divergence or None."""
+        tr = self.tr
+        f = tr.filter
+        L = f.layout
+        idx = np.flatnonzero(self.is_pulse[a:b]) + a
+        if idx.size == 0:
+            return None
+        tp_all = self.t[idx]
+        set_id = int(self.sid[a])
+        if f._t_first is None:
+            f._t_first = float(tp_all[0])
+        f._rereference(float(tp_all[0]))
+        t_ref = f.t_ref
+        lin = f._lin_state()
+        p = lin.params(L)
+        dirs = self.directions(set_id)
+        tau, src, slit = predict_candidates(tr.sensor, p, lin.chain, dirs, tp_all[0] - t_ref - 2 * NEAR_S,
+                                            tp_all[-1] - t_ref + 2 * NEAR_S)
+        f.n_refresh += 1
+        tpred = tau + t_ref
+        n_c = tpred.size
+        K = K_CANDIDATES
+        N = idx.size
+        M = N
+        cid = np.zeros((M, K), dtype=np.int64)
+        valid = np.zeros((M, K), dtype=bool)
+        k0 = np.zeros(M, dtype=np.int64)
+        cand_dirs = np.zeros((M, K, 3))
+        cand_slit = np.zeros((M, K))
+        logp = np.zeros((M, K))
+        if n_c:
+            i0 = np.searchsorted(tpred, tp_all)
+            c_ = i0[:, None] + np.arange(-(K // 2), K - K // 2)[None, :]
+            inside = (c_ >= 0) & (c_ < n_c)
+            c_ = np.clip(c_, 0, n_c - 1)
+            gap = np.abs(tpred[c_] - tp_all[:, None])
+            cid[:N] = c_
+            valid[:N] = inside & (gap <= NEAR_S)
+            k0[:N] = np.argmin(np.where(inside, gap, np.inf), axis=1)
+            cand_dirs[:N] = dirs[src[c_]]
+            cand_slit[:N] = slit[c_] - 1
+            logp[:N] = f.log_prior[src[c_], slit[c_] - 1]
+        cand = {"cid": cid[:N], "valid": valid[:N], "k0": k0[:N], "dirs": cand_dirs[:N], "slit": cand_slit[:N],
+                "logp": logp[:N]}
+        free_cols = tuple(sq.PARAM_ORDER.index(k) for k in L.free)
+        qfix = np.array([float(lin.chain[sq.CHAIN.index(k)]) if k in sq.CHAIN else float(p[k]) for k in sq.PARAM_ORDER])
+        sp = SetPass(f, f.xr.copy(), f.Pr.copy(), f.t, tp_all, cand, qfix, t_ref, free_cols, linearise)
+        ukf = f.settings.kind == "ukf"
+        ncl0 = float(f._n_clutter)
+        ncl_before = ncl0 + np.arange(N)          # first guess: nothing associates before (refined below)
+        W = np.zeros(0, dtype=np.int64)
+        res = sp.filter(np.zeros(N, dtype=bool), np.zeros(N, dtype=np.int64))
+        deadline = np.zeros(0)
+        prev = None
+        reject = np.zeros(N, dtype=bool)
+        ukf_priors = None
+        stale = np.zeros(0, dtype=np.int64)
+        for it in range(MAX_ITERATIONS):
+            valid_, kb, cb, sb, yb, Sb = sp.associate(W, res, deadline, ncl_before, n_c)
+            win = sp.winners(valid_ & ~reject, cb, sb)
+            key = (win.tobytes(), kb[win].tobytes())
+            if key == prev and not stale.size and (not ukf or it > 2):
+                break
+            res = sp.filter(win, kb, ukf_priors)
+            if ukf_priors is not None and not np.all(res["ok"]):
+                reject[res["idx"][~res["ok"]]] = True       # UKF NIS past the gate: no update, clutter
+                win &= ~reject
+                res = sp.filter(win, kb, ukf_priors)
+            W = res["idx"]
+            res["cid"] = cb[W]
+            deadline = tp_all[W] - yb[W] + np.sqrt(f.gate * Sb[W])
+            xp, Pp = sp.priors(res)
+            if ukf:
+                ukf_priors = (xp, Pp)
+            ncl_before = ncl0 + np.concatenate([[0], np.cumsum(~win)[:-1]])
+            # re-linearise the pulses whose prior moved from their linearisation point
+            move = np.abs(xp - sp.lin_x) > L.tol[None, :]
+            stale = np.flatnonzero(np.any(move, axis=1) & cand["valid"].any(axis=1))
+            if stale.size:
+                sp.lin_x[stale] = xp[stale]
+                sp.r[stale], sp.J[stale] = sp._linearise(stale)
+                self.n_relin = getattr(self, "n_relin", 0) + 1
+            prev = key
+        self.iterations = getattr(self, "iterations", 0) + it + 1
+        idx_w = res["idx"]
+        out = {"t": tp_all[idx_w], "row": idx[idx_w], "cid": cid[idx_w, kb[idx_w]], "y": res["y"], "S": res["S"],
+               "x_prior": res["x_prior"], "P_prior": res["P_prior"], "x_post": res["x_post"], "P_post": res["P_post"]}
+        step_of = idx_w                                  # the pulse of each update
+        ncl_end = ncl0 + float(np.sum(~win))
+        cut, reason = self._divergence(f, step_of, out, tp_all, tpred, N)
+        keep = np.arange(idx_w.size) if cut is None else np.flatnonzero(step_of <= cut)
+        self._commit(f, {k: v[keep] for k, v in out.items()}, set_id, t_ref, src, slit, tpred)
+        f._n_clutter = int(round(ncl_end))      # (after a divergence: the count at the end of the set)
+        if cut is not None:
+            tr._diverge(float(tp_all[min(cut, N - 1)]), reason)
+            return int(idx[min(cut, N - 1)])
+        return None
+
+    def _commit(self, f, out, set_id, t_ref, src, slit, tpred):
+        """The updates into the :class:`sq.Filter` (history, Update records, used transits, state)."""
+        m = out["t"].size
+        if m == 0:
+            return
+        raw = f._raw
+        k_base = len(raw["t"])
+        ts, rows, cids, ys, Ss = out["t"], out["row"], out["cid"], out["y"], out["S"]
+        nis = ys * ys / Ss
+        raw["t"].extend(ts.tolist())
+        raw["t_ref"].extend([t_ref] * m)
+        for key in ("x_prior", "P_prior", "x_post", "P_post"):
+            raw[key].extend(list(out[key]))
+        raw["tail"].extend([f.tail] * m)
+        names = f.names
+        Update = sq.Update
+        srcs = src[cids].tolist()
+        sls = slit[cids].tolist()
+        f.updates.extend(Update(t=t, row=r, set_id=set_id, source=names[s_], slit=l_, innovation_s=y, S_s2=S, nis=v,
+                                k=k_base + j)
+                         for j, (t, r, s_, l_, y, S, v) in enumerate(zip(ts.tolist(), rows.tolist(), srcs, sls,
+                                                                         ys.tolist(), Ss.tolist(), nis.tolist())))
+        f._used_t.extend(tpred[cids].tolist())
+        f._used_code.extend((src[cids] * 4 + slit[cids]).tolist())
+        f.xr = np.array(out["x_post"][-1])
+        f.Pr = np.array(out["P_post"][-1])
+        f.t = float(out["t"][-1])
+        f._hist = None
+        if self.tr.on_update is not None:
+            for u in f.updates[-m:]:
+                self.tr.on_update(u, f)
+
+    def _divergence(self, f, step_of, out, tp_all, tpred, N):
+        """The first pulse (step) at which the tracker's divergence tests fire, or (None, None)."""
+        tr = self.tr
+        s = f.settings
+        W = s.divergence_window
+        first = []
+        # windowed NIS, every 10 updates once W are in
+        n0 = len(f.updates)
+        nis = out["y"] ** 2 / out["S"]
+        if step_of.size:
+            allnis = np.concatenate([np.array([u.nis for u in f.updates[-W:]]), nis]) if n0 else nis
+            off = min(n0, W)
+            counts = n0 + np.arange(1, step_of.size + 1)
+            cs = np.concatenate([[0.0], np.cumsum(allnis)])
+            sel = np.flatnonzero((counts >= W) & (counts % 10 == 0))
+            for j in sel:
+                e = off + j + 1
+                m = (cs[e] - cs[e - W]) / W
+                if not (tr.nis_lo <= m <= tr.nis_hi):
+                    first.append((int(step_of[j]), f"windowed NIS {m:.2f} outside [{tr.nis_lo:.2f}, "
+                                                   f"{tr.nis_hi:.2f}] over {W} updates"))
+                    break
+        # starvation: steps without an update
+        period = 360.0 / f.spin_rate_deg_s
+        last0 = f.updates[-1].t if f.updates else tr.segments[-1].start_t
+        done = np.zeros(N, dtype=bool)
+        done[step_of] = True
+        upd_t = np.full(N, -np.inf)
+        upd_t[step_of] = out["t"]
+        last = np.maximum.accumulate(np.maximum(upd_t, last0))
+        cand = np.flatnonzero(~done & (tp_all - last >= s.starve_scans * period))
+        if cand.size:
+            passed = np.searchsorted(tpred, tp_all[cand]) - np.searchsorted(tpred, last[cand], side="right")
+            hit = np.flatnonzero(passed >= 10)
+            if hit.size:
+                i = int(cand[hit[0]])
+                first.append((i, f"no association for {tp_all[i] - last[i]:.2f} s while {int(passed[hit[0]])} "
+                                 f"transits were predicted"))
+        # association rate (needs the initialisation's detection counts)
+        if f.detections_per_scan is not None:
+            expected = f.detections_per_scan * f.spin_rate_deg_s / 360.0 * sq.RATE_WINDOW_S
+            if expected >= 20:
+                all_t = np.concatenate([np.array([u.t for u in f.updates]) if f.updates else np.zeros(0),
+                                        out["t"]])
+                order_t = np.sort(all_t)
+                start_t = tr.segments[-1].start_t
+                for i in range(N):
+                    t = tp_all[i]
+                    if t - tr._last_pulse_t > 0.5:
+                        tr._rate_since = t
+                    tr._last_pulse_t = t
+                    if t - tr._rate_checked < 1.0:
+                        continue
+                    tr._rate_checked = t
+                    if t - start_t < 2 * sq.RATE_WINDOW_S or t - tr._rate_since < sq.RATE_WINDOW_S:
+                        continue
+                    n_upd = int(n0 + np.sum(step_of <= i))
+                    n = n_upd - int(np.searchsorted(order_t[:n_upd], t - sq.RATE_WINDOW_S))
+                    if n < 0.25 * expected:
+                        first.append((i, f"{n} associations over {sq.RATE_WINDOW_S:.0f} s where {expected:.0f} "
+                                         f"were expected"))
+                        break
+        if not first:
+            return None, None
+        return min(first)
+
+
+def sq_bucket(n: int, minimum: int = 512) -> int:
+    size = minimum
+    while size < n:
+        size *= 2
+    return size
+
+
+def scan_supported(settings: "sq.FilterSettings") -> bool:
+    """Whether the batched engine implements these settings (else :func:`track_tape_scan` falls back to
+    the per-pulse engine): look-ahead association, no spin-acceleration process noise, no pulse-width
+    likelihood (``width_test``, where the settings have it)."""
+    return (settings.lookahead and settings.process.spin_accel_per_sqrt_s == 0.0
+            and not getattr(settings, "width_test", False))
+
+
+def track_tape_scan(tape, config, free: Sequence[str], settings: "sq.FilterSettings | None" = None,
+                    initializer=None, initial=None, inflate: float = 100.0, smooth: bool = False, rotation=None,
+                    on_update=None, on_event=None) -> "sq.TrackResult":
+    """:func:`filters.sequential.track_tape` with the compiled whole-tape engine (module docstring).
+    ``on_update(Update, Filter)`` is called after each data set for its updates (the filter then holds
+    the set's last state)."""
+    settings = settings or sq.FilterSettings(sigma_us=config.sensor.transit_sigma_us)
+    if not scan_supported(settings):
+        return sq.track_tape(tape, config, free, settings, initializer=initializer, initial=initial,
+                             inflate=inflate, smooth=smooth, rotation=rotation, on_update=on_update)
+    if initializer is None and initial is None:
+        initializer = sq.batch_initializer(config, free, rotation=rotation, frame=config.frame)
+    tr = sq.Tracker(tape.epoch, config, free, settings, initializer=initializer, initial=initial, inflate=inflate,
+                    rotation=rotation, on_update=on_update, on_event=on_event)
+    run = _Run(tape, tr)
+    kinds = np.asarray(tape.kind)
+    tr.n_rows = int(kinds.size)
+    tr.n_pulses = int(np.sum(kinds == "pulse"))
+    tr.n_sun = int(np.sum(kinds == "sun"))
+    for s, t in zip(run.sid[run.run_start].tolist(), run.t[run.run_start].tolist()):
+        tr.first_t.setdefault(int(s), float(t))
+    pos = 0
+    n = run.t.size
+    while pos < n:
+        a, b = run.run_of(pos)
+        if tr.filter is None:
+            if initial is not None and not tr.segments:
+                tr._start(initial[0], np.asarray(initial[1]), float(run.t[pos]), "a-priori")
+            elif not run.acquire(pos, b):
+                pos = b
+                continue
+        cut = run.track(pos, b)
+        pos = b if cut is None else cut + 1
+    return sq.result_of(tr, smooth)
