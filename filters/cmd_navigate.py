@@ -86,6 +86,10 @@ def register(subparsers) -> None:
                         "without --truth)")
     p.add_argument("--days", type=int, help="only the first N days of the arc (default: all eight)")
     p.add_argument("--noise-rate", type=float, default=20.0, help="noise pulses per second with --stars (default 20)")
+    p.add_argument("--scenario", choices=("moon", "probe"), default="moon",
+                   help="moon: the 1968 Moon arc (default); probe: the Table 4-IV/4-V ejected probe "
+                        "(docs/probe-navigation.md)")
+    p.add_argument("--table", choices=("4-IV", "4-V"), default="4-IV", help="probe geometry (with --scenario probe)")
     p.add_argument("--quiet", action="store_true")
     p.set_defaults(func=cmd_simulate_nav)
 
@@ -212,6 +216,8 @@ def star_pulses(sim, scenario, rng, noise_rate_hz=20.0, sigma_us=30.0, moon_blan
 
 
 def cmd_simulate_nav(args) -> int:
+    if getattr(args, "scenario", "moon") == "probe":
+        return cmd_simulate_probe(args)
     from pathlib import Path
 
     import numpy as np
@@ -479,3 +485,56 @@ def orbit_document(sol, epoch_iso, extra=None) -> dict:
         doc["probe_ejection_deg"] = {"ra": sol.probe_direction_deg[0], "dec": sol.probe_direction_deg[1]}
     doc.update(extra or {})
     return doc
+
+
+def cmd_simulate_probe(args) -> int:
+    """``spintrack simulate-nav --scenario probe``: one tape + truth of the Table 4-IV (or --table 4-V) probe.
+
+    Writes ``probe-<date>.csv`` (spintrack-tape/1: probe pulses, centre =
+    transit time, one set per data set) and ``probe-<date>.truth.json``
+    (spintrack-truth/1 with row labels ``source: "probe"``, per-set
+    attitudes, the orbit at ejection and the ejection direction).  Reads
+    ``args.seed``, ``args.out``, ``args.interval``, ``args.quiet`` and, if
+    present, ``args.sigma_us`` (default 40 here: the report's probe noise)
+    and ``args.table`` ("4-IV" or "4-V").
+    """
+    import json
+    import sys
+    from pathlib import Path
+
+    import numpy as np
+
+    from filters.atomic import write_text
+    from filters.tape import TAPE_FORMAT, Tape, format_tape
+    from models.orbit.simulate_probe import simulate_probe_navigation, table_4_iv_scenario, table_4_v_scenario
+
+    sigma = getattr(args, "sigma_us", None)
+    sigma = 40.0 if sigma is None or sigma == 5.0 else float(sigma)     # 5.0 is the Moon default of simulate-nav
+    common = dict(set_interval_s=float(getattr(args, "interval", 600.0) or 600.0), sigma_us=sigma)
+    table = getattr(args, "table", "4-IV") or "4-IV"
+    sc = table_4_v_scenario(**common) if table == "4-V" else table_4_iv_scenario(**common)
+    sim = simulate_probe_navigation(sc, int(args.seed))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    order = np.argsort(sim.t, kind="stable")
+    date = sim.ejection_utc[:10]
+    tape = Tape(epoch=sim.ejection_utc, metadata={"format": TAPE_FORMAT, "epoch": sim.ejection_utc,
+                                                  "spacecraft": "ATS-3", "sensor": "slit-scanner",
+                                                  "scenario": "probe-navigation-1968"},
+                set_id=sim.set_key[order], t=sim.t[order], kind=np.array(["pulse"] * order.size),
+                width=sim.width_s[order], amplitude=np.full(order.size, np.nan))
+    truth = {"format": "spintrack-truth/1", "scenario": "probe-navigation-1968", "epoch": sim.ejection_utc,
+             "frame": "ICRF", "model": "fixed-axis", "seed": int(args.seed), "probe_sigma_us": sigma,
+             "table": table, "set_attitudes": [{"set": k, **v} for k, v in sorted(sim.attitude_true.items())],
+             "orbit": {"epoch": sim.ejection_utc, "frame": "GCRS", "time_scale": "TDB", "force": sc.force,
+                       "r_km": sim.truth_state[:3].tolist(), "v_km_s": sim.truth_state[3:].tolist()},
+             "probe": {"speed_km_s": sim.speed_km_s, "ra_deg": sim.ejection_ra_deg, "dec_deg": sim.ejection_dec_deg,
+                       "azimuth_deg": sc.azimuth_deg, "elevation_deg": sc.elevation_deg},
+             "rows": [{"source": "probe", "slit": int(sim.slit[i]), "t_true": float(sim.t_true[i]),
+                       "distance_km": float(sim.distance_km[i])} for i in order]}
+    write_text(out / f"probe-{date}.csv", format_tape(tape))
+    write_text(out / f"probe-{date}.truth.json", json.dumps(truth, indent=1) + "\n")
+    if not getattr(args, "quiet", False):
+        print(f"simulate-nav --scenario probe: {len(sim)} probe transits (Table {table} geometry, {sigma:g} us) "
+              f"-> {out}/", file=sys.stderr)
+    return 0

@@ -312,6 +312,10 @@ def solve_orbit(obs: NavObservations, x0_guess, epoch, *, force_model=None, tabl
     mask = used
     w = w_all[mask]
     _, cov, rank = _normal_solve(J[mask], r[mask], w, prior=_prior_rows(prior, p))
+    if rank < p.size:
+        # a rank-deficient normal matrix (e.g. under 2 h of probe sightings) has no solution, whatever
+        # the steps did: its truncated-SVD covariance would report sigmas of zero along the null space
+        converged, reason = False, f"rank deficient: {rank} of {p.size} unknowns determined"
     dof = max(int(mask.sum()) - p.size, 1)
     chi2 = float(np.sum(w * r[mask] ** 2))
     vf = chi2 / dof

@@ -168,15 +168,16 @@ def test_40us_noise_error_within_reported_covariance(sim):
 
 
 def test_cli_writer_tape_and_truth_agree_with_the_simulation(sim, tmp_path):
-    """simulate_nav_probe_cli (the `simulate-nav --scenario probe` body): the tape re-reads to the simulated
+    """`spintrack simulate-nav --scenario probe`: the tape re-reads to the simulated
     transits of the same seed and interval, with 40 us noise, one truth row per pulse."""
-    import argparse
     import json
 
     from filters.tape import read_tape
 
-    args = argparse.Namespace(seed=7, out=str(tmp_path), interval=1800.0, sigma_us=None, quiet=True, table="4-IV")
-    assert SP.simulate_nav_probe_cli(args) == 0
+    from filters.cli import main
+
+    assert main(["simulate-nav", "--scenario", "probe", "--table", "4-IV", "--seed", "7", "--out", str(tmp_path),
+                 "--interval", "1800", "--quiet"]) == 0
     tape = read_tape(tmp_path / "probe-1968-07-20.csv")
     doc = json.loads((tmp_path / "probe-1968-07-20.truth.json").read_text())
     assert len(tape) == len(doc["rows"]) == len(sim)

@@ -79,7 +79,6 @@ __all__ = [
     "probe_setup",
     "solve_probe",
     "probe_errors",
-    "simulate_nav_probe_cli",
 ]
 
 EJECTION_UTC_1968 = "1968-07-20T00:00:00Z"     # Day 202 0000 GMT (seed line 1822)
@@ -393,53 +392,3 @@ def probe_errors(sol, sim: ProbeSimulation) -> dict:
         "dra_deg": float(dra), "ddec_deg": float(sim.ejection_dec_deg - dec), "rss_km": float(np.linalg.norm(d[:3])),
         "sigma_r_km": np.sqrt(np.diag(cov)), "q_pos": q,
     }
-
-
-def simulate_nav_probe_cli(args) -> int:
-    """``spintrack simulate-nav --scenario probe``: one tape + truth of the Table 4-IV (or --table 4-V) probe.
-
-    Writes ``probe-<date>.csv`` (spintrack-tape/1: probe pulses, centre =
-    transit time, one set per data set) and ``probe-<date>.truth.json``
-    (spintrack-truth/1 with row labels ``source: "probe"``, per-set
-    attitudes, the orbit at ejection and the ejection direction).  Reads
-    ``args.seed``, ``args.out``, ``args.interval``, ``args.quiet`` and, if
-    present, ``args.sigma_us`` (default 40 here: the report's probe noise)
-    and ``args.table`` ("4-IV" or "4-V").
-    """
-    import json
-    import sys
-    from pathlib import Path
-
-    from filters.atomic import write_text
-    from filters.tape import TAPE_FORMAT, Tape, format_tape
-
-    sigma = getattr(args, "sigma_us", None)
-    sigma = 40.0 if sigma is None or sigma == 5.0 else float(sigma)     # 5.0 is the Moon default of simulate-nav
-    common = dict(set_interval_s=float(getattr(args, "interval", 600.0) or 600.0), sigma_us=sigma)
-    table = getattr(args, "table", "4-IV") or "4-IV"
-    sc = table_4_v_scenario(**common) if table == "4-V" else table_4_iv_scenario(**common)
-    sim = simulate_probe_navigation(sc, int(args.seed))
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    order = np.argsort(sim.t, kind="stable")
-    date = sim.ejection_utc[:10]
-    tape = Tape(epoch=sim.ejection_utc, metadata={"format": TAPE_FORMAT, "epoch": sim.ejection_utc,
-                                                  "spacecraft": "ATS-3", "sensor": "slit-scanner",
-                                                  "scenario": "probe-navigation-1968"},
-                set_id=sim.set_key[order], t=sim.t[order], kind=np.array(["pulse"] * order.size),
-                width=sim.width_s[order], amplitude=np.full(order.size, np.nan))
-    truth = {"format": "spintrack-truth/1", "scenario": "probe-navigation-1968", "epoch": sim.ejection_utc,
-             "frame": "ICRF", "model": "fixed-axis", "seed": int(args.seed), "probe_sigma_us": sigma,
-             "table": table, "set_attitudes": [{"set": k, **v} for k, v in sorted(sim.attitude_true.items())],
-             "orbit": {"epoch": sim.ejection_utc, "frame": "GCRS", "time_scale": "TDB", "force": sc.force,
-                       "r_km": sim.truth_state[:3].tolist(), "v_km_s": sim.truth_state[3:].tolist()},
-             "probe": {"speed_km_s": sim.speed_km_s, "ra_deg": sim.ejection_ra_deg, "dec_deg": sim.ejection_dec_deg,
-                       "azimuth_deg": sc.azimuth_deg, "elevation_deg": sc.elevation_deg},
-             "rows": [{"source": "probe", "slit": int(sim.slit[i]), "t_true": float(sim.t_true[i]),
-                       "distance_km": float(sim.distance_km[i])} for i in order]}
-    write_text(out / f"probe-{date}.csv", format_tape(tape))
-    write_text(out / f"probe-{date}.truth.json", json.dumps(truth, indent=1) + "\n")
-    if not getattr(args, "quiet", False):
-        print(f"simulate-nav --scenario probe: {len(sim)} probe transits (Table {table} geometry, {sigma:g} us) "
-              f"-> {out}/", file=sys.stderr)
-    return 0
