@@ -16,7 +16,7 @@ The geometry is not re-derived here: spikes and edges come from
 :meth:`models.sensors.earth_sensor.EarthSensor.predict_transits` (which
 decides when the field sees sunlit Earth and whether an edge is a horizon
 or a terminator), the attitude from :class:`models.attitude_explorer.ExplorerSpin`,
-the orbit from :func:`models.explorer_orbit.earth_vector_er` (Appendix I
+the orbit from :func:`models.explorer_orbit.position_km` (Appendix I
 mean elements with J2 rates) and the Sun from DE421 (skyfield, offline),
 seen from the spacecraft at the middle of each data set (it moves 0.04
 deg/hour, << the 0.12 deg of a 2 ms timing error at 60 deg/s).
@@ -33,16 +33,23 @@ a seed give the same record bit for bit):
 * dropouts: each spike, and each earth pulse (both its edges together), is
   lost with ``dropout_probability``; a pulse whose noisy trailing edge
   comes before its leading edge (a grazing pulse shorter than the noise)
-  is not recorded either.
+  is not recorded either;
+* sensor resolution: earth pulses and gaps shorter than ``min_pulse_ms``
+  are not resolved, and edges the earth-sensor model returns out of in/out
+  alternation (deep twilight) are dropped (:func:`clean_edges`).
+
+The orbit is evaluated once for all sets and interpolated per set
+(:func:`orbit_interpolators`, error ~4e-10 km).
 
 Data sets: ``n_sets`` records of ``rotations_per_set`` rotations, one every
 ``set_interval_s`` seconds (start to start), the first at the epoch.
 
->>> sc = ExplorerScenario(name="x", description="", epoch="1961-05-01T00:00:00Z",
-...                       orbit=__import__("models.explorer_orbit", fromlist=["Orbit"]).Orbit.nominal(),
+>>> sc = ExplorerScenario(name="x", description="", epoch="1961-05-01T00:00:00Z", orbit=Orbit.nominal(),
 ...                       ra_deg=120.0, dec_deg=30.0, n_sets=2, set_interval_s=600.0)
 >>> sc.spin_period_s(), sc.set_windows()
 (6.0, [(0.0, 60.0), (600.0, 660.0)])
+>>> round(sc.params()["sdot_deg_s"], 6), sc.params()["sun_gain_drift_per_day"]
+(60.0, -0.02)
 """
 from __future__ import annotations
 
@@ -51,7 +58,7 @@ from dataclasses import asdict, dataclass, field
 import numpy as np
 
 from models.attitude_explorer import ExplorerSpin, explorer_params, precession_rate_deg_day
-from models.explorer_orbit import EARTH_RADIUS_KM, Orbit, earth_vector_er, position_km
+from models.explorer_orbit import EARTH_RADIUS_KM, Orbit, position_km
 from models.sensors.earth_sensor import HORIZON, TERMINATOR, EarthSensor
 from models.sensors.sun_sensor import SunSensor
 
