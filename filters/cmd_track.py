@@ -82,6 +82,9 @@ def cmd_track(args) -> int:
     from filters.solution import minimal_document, write_solution
 
     config = load_config(args.config)
+    if config.sensor.type == "sun-earth":  # Explorer XI sun/earth rows (issue 7)
+        from filters.cmd_track_sun_earth import run as run_sun_earth
+        return run_sun_earth(args, config, None)
     free = ([f.strip() for f in args.free.split(",") if f.strip()] if args.free
             else list(dict.fromkeys(list(config.solve.free) + ["sddot_deg_s2"])))
     try:

@@ -163,6 +163,7 @@ class SunEarthSettings:
     sun_sigma_s: float = 2e-3                  # config [sensor] sun_sigma_ms / 1000
     earth_sigma_s: float = 5e-3                # config [sensor] earth_sigma_ms / 1000
     amplitude_sigma: float = 0.03              # config [sensor] amplitude_sigma (cosine units)
+    terminator_sigma_s: float | None = None    # terminator edges (default earth_sigma_s)
     gate_probability: float = 0.9999           # chi-square gate on the NIS (1 dof): 15.1
     process: SunEarthProcessNoise = field(default_factory=SunEarthProcessNoise)
     ukf_alpha: float = 1e-3
@@ -175,7 +176,12 @@ class SunEarthSettings:
         return cls(sun_sigma_s=s.sun_sigma_ms * 1e-3, earth_sigma_s=s.earth_sigma_ms * 1e-3,
                    amplitude_sigma=s.amplitude_sigma, **kw)
 
-    def sigma_of(self, kind: int) -> float:
+    def terminator_sigma(self) -> float:
+        return self.earth_sigma_s if self.terminator_sigma_s is None else self.terminator_sigma_s
+
+    def sigma_of(self, kind: int, channel: int = HORIZON) -> float:
+        if int(kind) == KIND_EARTH and int(channel) == TERMINATOR:
+            return self.terminator_sigma()
         return (self.sun_sigma_s, self.amplitude_sigma, self.earth_sigma_s)[int(kind)]
 
 
@@ -477,7 +483,7 @@ class SunEarthFilter:
         channel = int(rows.channel[i]) if kind == KIND_EARTH else 0
         if kind == KIND_EARTH and channel < 0:
             channel = self.decide_channel(rows, i)
-        R = self.settings.sigma_of(kind) ** 2
+        R = self.settings.sigma_of(kind, channel) ** 2
         L = self.layout
         q = full_vector(L, self.x, self.fixed)
         args = self._row_args(rows, i)

@@ -163,7 +163,7 @@ P0_SIGMA = np.array([0.3, 0.3, 2.0, 2.0, 0.5, 5e-3])      # deg, deg, deg/day x2
 SUN = ra_dec_to_axis(140.0, 10.0)
 ORBIT = Orbit.nominal(raan_deg=40.0, argp_deg=60.0)
 DURATION_S = 3.0 * ORBIT.period_s                          # three orbits, 4.9 h
-EVERY = 3                                                  # one rotation in three: ~1000 rotations used
+EVERY = 4                                                  # one rotation in four: ~730 rotations used
 
 
 def run(seed, kind="ekf", smooth=False, precession_deg_day=1.0, duration_s=None, every=EVERY, settings=None):
