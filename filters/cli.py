@@ -231,11 +231,11 @@ def cmd_demo(args) -> int:
     from models.paths import data_dir
 
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
     started = time.perf_counter()
     print(f"spintrack demo: scenario {args.scenario}, seed {args.seed}, output in {out}/")
     scenario, sim = _simulate(args.scenario, args.seed, sets=args.sets, progress_label=f"simulate {args.scenario}",
                               allow_explorer=False)
+    out.mkdir(parents=True, exist_ok=True)    # only once the scenario is accepted: a refusal leaves nothing
     tape = simulation_to_tape(scenario, sim)
     tape_path, truth_path, scat_path = out / "tape.csv", out / "truth.json", out / "tape.scat"
     from filters.atomic import write_text
