@@ -311,3 +311,34 @@ def test_ekf_and_ukf_agree(ekf_runs):
     assert np.max(np.abs(d)) < 0.2, d
     ratio = np.sqrt(np.diag(ukf.final_P) / np.diag(ekf.final_P))
     assert np.all(np.abs(ratio - 1.0) < 0.1), ratio
+
+
+def test_rts_matches_slit_smoother_where_transitions_coincide():
+    """Without rate terms the layout's F is the slit filter's Taylor transition: the two RTS
+    smoothers must give the same result on the same history (a random, consistent one)."""
+    from filters import sequential as sq
+    from filters.sun_earth_filter import rts_smooth
+
+    free = ("xi1_deg", "xi2_deg", "s0_deg", "sdot_deg_s")
+    mine, slit = SunEarthLayout(free), sq.Layout(free)
+    rng = np.random.default_rng(5)
+    noise = SunEarthProcessNoise()
+    t = np.cumsum(rng.uniform(0.5, 3.0, 40))
+    h = {"t": list(t), "x_prior": [], "P_prior": [], "x_post": [], "P_post": []}
+    x, P = np.array([10.0, 20.0, 100.0, 60.0]), np.diag([1e-2, 1e-2, 1e-2, 1e-6])
+    for k in range(t.size):
+        if k:
+            F = mine.transition(t[k] - t[k - 1])
+            x, P = F @ x, F @ P @ F.T + mine.process_covariance(noise, t[k] - t[k - 1])
+        h["x_prior"].append(x.copy())
+        h["P_prior"].append(P.copy())
+        H = rng.standard_normal(4)
+        S = float(H @ P @ H + 1e-6)
+        x, P = sq.joseph_update(x, P, H, rng.standard_normal() * 1e-3, S, 1e-6)
+        h["x_post"].append(x.copy())
+        h["P_post"].append(P.copy())
+    a, b = rts_smooth(mine, h), sq.rts_smooth(slit, h, sq.ProcessNoise())
+    dx = max(float(np.abs(sq.wrap180(np.asarray(u) - np.asarray(v))).max()) for u, v in zip(a["x"], b["x"]))
+    dP = max(float(np.abs(np.asarray(u) - np.asarray(v)).max()) for u, v in zip(a["P"], b["P"]))
+    assert dx < 1e-10 and dP < 1e-14, (dx, dP)
+    assert np.all(np.diag(a["P"][0]) <= np.diag(h["P_post"][0]) + 1e-18)   # smoothing never loses information
