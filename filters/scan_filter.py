@@ -303,8 +303,10 @@ class SetPass:
     update here) with the ``Lambda`` of a first pass without it (error of the order of the square of
     the set's total ``Q / P``, a few 1e-4 of the variance over a set at the default axis noise)."""
 
-    def __init__(self, f, x0, P0, t_last, t, cand, qfix, t_ref, free_cols, lin_fn):
+    def __init__(self, f, x0, P0, t_last, t, cand, qfix, t_ref, free_cols, lin_fn, wstat=None, wnoise=None):
         self.f = f
+        self.wstat = f._wstat if wstat is None else wstat
+        self.wnoise = f._wnoise if wnoise is None else wnoise
         self.n = f.layout.n
         self.x0, self.P0, self.t_last = x0, P0, float(t_last)
         self.t = t
@@ -315,6 +317,12 @@ class SetPass:
         N, K = cand["cid"].shape
         self.N, self.K = N, K
         self.lin_x = np.broadcast_to(x0, (N, self.n)).copy()
+        self.lw = None
+        if getattr(f.settings, "width_test", False) and cand.get("width") is not None:
+            with np.errstate(divide="ignore", invalid="ignore"):
+                wd = cand["width"]
+                self.lw = np.where(wd > 0, np.log(np.where(wd > 0, wd, 1.0)), np.nan)
+        self.win_group = np.zeros(0, dtype=np.int64)
         self.r, self.J = self._linearise(np.arange(N))
 
     def _linearise(self, rows):
@@ -325,10 +333,12 @@ class SetPass:
         return r.reshape(-1, K), J.reshape(-1, K, n)
 
     # ------------------------------------------------------------------
-    def decide(self, xp, Pp, ncl_before, first_win, limit):
+    def decide(self, xp, Pp, ncl_before, first_win, limit, wl):
         """The best gated candidate of every pulse under the priors ``(xp, Pp)`` (per pulse): window, gate,
-        score, transits used before (``first_win[cid] < limit``), clutter test with the clutter counts
-        ``ncl_before``. Returns ``(valid, kb, cid, score, y, S)``."""
+        score (with the width log-likelihood ratio ``wl``), transits used before (``first_win[cid] <
+        limit``), the clutter likelihood-ratio test with the clutter counts ``ncl_before`` and the
+        rarely-detected-source posterior test (:meth:`sq.Filter._associate`). Returns ``(valid, kb, cid,
+        score, y, S, nis_limit)``."""
         f, c = self.f, self.c
         s = f.settings
         ar = np.arange(self.N)
@@ -339,21 +349,78 @@ class SetPass:
         nis = y * y / S
         ok = (c["valid"] & (np.abs(y) <= w[:, None]) & (nis <= f.gate)
               & ~(first_win[c["cid"]] < limit[:, None]))
-        score = -0.5 * nis - 0.5 * np.log(S) + c["logp"]
+        score = -0.5 * nis - 0.5 * np.log(S) + c["logp"] + wl
         kb = np.argmax(np.where(ok, np.maximum(score, -1e300), -np.inf), axis=1)
         has = ok[ar, kb]
-        sb, Sb = score[ar, kb], S[ar, kb]
+        sb, Sb, nb = score[ar, kb], S[ar, kb], nis[ar, kb]
+        nis_limit = np.full(self.N, f.gate)
         if s.clutter_test:
+            test = Sb < 4.0 * f.R
             rate = (ncl_before + 1.0) / np.maximum(self.t - f._t_first, 1.0)
-            has &= ~((Sb < 4.0 * f.R) & (sb - f._log_2pi <= np.log(rate)))
-        return has, kb, c["cid"][ar, kb], sb, y[ar, kb], Sb
+            with np.errstate(invalid="ignore"):
+                rest = sb + 0.5 * nb - f._log_2pi - np.log(rate)
+                has &= ~(test & (rest - 0.5 * nb <= 0.0))
+                nis_limit = np.where(test, np.minimum(f.gate, 2.0 * rest), nis_limit)
+                msp = getattr(s, "min_source_posterior", None)
+                if msp is not None:
+                    p_d = np.exp(c["logp"][ar, kb])
+                    q = rate * 2.0 * np.sqrt(np.maximum(nis_limit, 0.0) * Sb)
+                    has &= ~(test & (p_d < 1.0) & (p_d < msp * (p_d + (1.0 - p_d) * q)))
+        return has, kb, c["cid"][ar, kb], sb, y[ar, kb], Sb, nis_limit
 
-    def associate(self, W, res, deadline, ncl_before, n_c):
+    def width_ratio(self, limit, W, first_clutter):
+        """``log f_source(w) - log f_clutter(w)`` (:meth:`sq.Filter.width_log_ratio`) of every pulse's
+        candidates, with the source models from the associations before pulse ``limit`` and the clutter
+        model from the pulses before it whose first association found nothing (``first_clutter``), each
+        on top of the filter's models from earlier sets; zeros without the width test."""
+        f = self.f
+        if self.lw is None:
+            return np.zeros((self.N, self.K))
+        g = self.c["group"]                                    # (N, K) source * 3 + slit - 1
+        ws = self.wstat.reshape(-1, 3)
+        n0, m0, M0 = ws[:, 0], ws[:, 1], ws[:, 2]
+        base = np.stack([n0, n0 * m0, M0 + n0 * m0 * m0], axis=1)           # (G, 3): n, sum, sum of squares
+        # source models: per group, cumulative sums over the winners in pulse order
+        lw_w = self.lw[W]
+        okw = np.isfinite(lw_w)
+        gw = self.win_group[okw]
+        iw = W[okw]
+        big = self.N + 2
+        keys = gw * big + iw
+        order = np.argsort(keys, kind="stable")
+        keys = keys[order]
+        vals = np.stack([np.ones(order.size), lw_w[okw][order], lw_w[okw][order] ** 2], axis=1)
+        cum = np.concatenate([np.zeros((1, 3)), np.cumsum(vals, axis=0)])
+        q = g * big + limit[:, None]
+        hi = np.searchsorted(keys, q, side="left")
+        lo = np.searchsorted(keys, g * big, side="left")
+        st = base[g] + cum[hi] - cum[lo]                       # (N, K, 3)
+        # clutter model: cumulative over the pulses before
+        lwc = np.where(first_clutter & np.isfinite(self.lw), self.lw, 0.0)
+        cnt = (first_clutter & np.isfinite(self.lw)).astype(float)
+        cc = np.concatenate([np.zeros((1, 3)), np.cumsum(np.stack([cnt, lwc, lwc * lwc], axis=1), axis=0)])
+        b0 = self.wnoise
+        bst = np.array([b0[0], b0[0] * b0[1], b0[2] + b0[0] * b0[1] ** 2]) + cc[np.minimum(limit, self.N)]
+        nmin = sq.Filter.WIDTH_MIN_N
+        floor = sq.Filter.WIDTH_SD_FLOOR
+        with np.errstate(invalid="ignore", divide="ignore"):
+            na, nb_ = st[..., 0], bst[:, 0][:, None]
+            ma, mb = st[..., 1] / na, bst[:, 1][:, None] / nb_
+            sa = np.maximum(np.sqrt(np.maximum(st[..., 2] - na * ma * ma, 0.0) / (na - 1.0)), floor)
+            sb = np.maximum(np.sqrt(np.maximum(bst[:, 2][:, None] - nb_ * mb * mb, 0.0) / (nb_ - 1.0)), floor)
+            lw = self.lw[:, None]
+            za, zb = (lw - ma) / sa, (lw - mb) / sb
+            r = -0.5 * za * za - np.log(sa) + 0.5 * zb * zb + np.log(sb)
+        use = (na >= nmin) & (nb_ >= nmin) & np.isfinite(lw)
+        return np.where(use, r, 0.0)
+
+    def associate(self, W, res, deadline, ncl_before, n_c, first_clutter):
         """Associations of every pulse given the previous iteration's winners ``W`` (their filter output
         ``res`` and gate deadlines): the per-pulse filter's rules -- a pulse inside the gate of the last
         association, still held, is first compared under the prior without it (same transit: the better
         pulse wins; nothing: noise; another transit: the held one commits and the pulse is associated
-        under the prior with it); transits committed before are used; one pulse per transit."""
+        under the prior with it); transits committed before are used; one pulse per transit.
+        Returns ``(valid, kb, cid, score, y, S, nis_limit, first_clutter)``."""
         N = self.N
         ar = np.arange(N)
         m1 = np.searchsorted(W, ar, side="left") - 1             # last winner strictly before each pulse
@@ -369,21 +436,25 @@ class SetPass:
         first_win = np.full(max(n_c, 1), N + 1, dtype=np.int64)
         cid_w = res.get("cid", np.zeros(0, dtype=np.int64))
         first_win[cid_w] = W
-        v1, k1, c1, s1, y1, S1 = self.decide(*prior(m1), ncl_before, first_win, ar)
+        self.win_group = res.get("group", np.zeros(0, dtype=np.int64))
+        wl1 = self.width_ratio(ar, W, first_clutter)
+        d1 = self.decide(*prior(m1), ncl_before, first_win, ar, wl1)
         if W.size == 0:
-            return v1, k1, c1, s1, y1, S1
+            return d1 + (~d1[0],)
         has_j = m1 >= 0
         j = np.where(has_j, W[np.maximum(m1, 0)], -1)
         cj = np.where(has_j, cid_w[np.maximum(m1, 0)], -1)
         candp = has_j & (self.t <= deadline[np.maximum(m1, 0)])
-        v0, k0, c0, s0, y0, S0 = self.decide(*prior(np.maximum(m1 - 1, -1)), ncl_before, first_win,
-                                             np.where(has_j, j, ar))
+        lim0 = np.where(has_j, j, ar)
+        wl0 = self.width_ratio(lim0, W, first_clutter) if self.lw is not None else wl1
+        d0 = self.decide(*prior(np.maximum(m1 - 1, -1)), ncl_before, first_win, lim0, wl0)
+        v0, c0 = d0[0], d0[2]
         flag = candp & v0 & (c0 != cj)
         cf = np.cumsum(flag)
         pend = candp & ((cf - flag) - cf[np.maximum(j, 0)] == 0)
         use0 = pend & (~v0 | (c0 == cj))
-        pick = lambda u, v: np.where(use0, u, v)  # noqa: E731
-        return pick(v0, v1), pick(k0, k1), pick(c0, c1), pick(s0, s1), pick(y0, y1), pick(S0, S1)
+        out = tuple(np.where(use0, u, v) for u, v in zip(d0, d1))
+        return out + (~np.where(pend, v0, d1[0]),)
 
     @staticmethod
     def winners(valid, cid, score):
@@ -572,27 +643,116 @@ class _Run:
             cand_dirs[:N] = dirs[src[c_]]
             cand_slit[:N] = slit[c_] - 1
             logp[:N] = f.log_prior[src[c_], slit[c_] - 1]
+        group = np.zeros((N, K), dtype=np.int64)
+        if n_c:
+            group = src[cid] * 3 + slit[cid] - 1
         cand = {"cid": cid[:N], "valid": valid[:N], "k0": k0[:N], "dirs": cand_dirs[:N], "slit": cand_slit[:N],
-                "logp": logp[:N]}
+                "logp": logp[:N], "group": group, "width": np.asarray(self.tape.width, dtype=float)[idx]}
         free_cols = tuple(sq.PARAM_ORDER.index(k) for k in L.free)
         qfix = np.array([float(lin.chain[sq.CHAIN.index(k)]) if k in sq.CHAIN else float(p[k]) for k in sq.PARAM_ORDER])
-        sp = SetPass(f, f.xr.copy(), f.Pr.copy(), f.t, tp_all, cand, qfix, t_ref, free_cols, linearise)
         ukf = f.settings.kind == "ukf"
-        ncl0 = float(f._n_clutter)
+        # the fixed point over the whole set; when it does not settle (a diffuse prior: every decision moves
+        # the state), the prefix whose decisions no longer change is exact (a pulse's prior depends only on
+        # the pulses before it): keep it and restart the set from there
+        x, P, t_last, ncl = f.xr.copy(), f.Pr.copy(), float(f.t), float(f._n_clutter)
+        wstat, wnoise = f._wstat.copy(), f._wnoise.copy()
+        parts = []
+        first_clutter_all = np.zeros(N, dtype=bool)
+        win_all = np.zeros(N, dtype=bool)
+        s0 = 0
+        while s0 < N:
+            rng = slice(s0, N)
+            sub = {k: v[rng] for k, v in cand.items()}
+            sp = SetPass(f, x, P, t_last, tp_all[rng], sub, qfix, t_ref, free_cols, linearise, wstat, wnoise)
+            res, win, kb, first_clutter, settled, p_stable = self._fixed_point(sp, ncl, ukf, n_c, group[rng], L)
+            n_sub = N - s0
+            if settled:
+                end = n_sub
+            else:
+                # keep the stable prefix, less the gates still open at its end (2 ms)
+                end = int(np.searchsorted(sp.t, sp.t[min(p_stable, n_sub - 1)] - 2e-3, side="left"))
+                end = max(end, 1)
+                self.restarts = getattr(self, "restarts", 0) + 1
+            keep_w = res["idx"] < end
+            part = {k: (v[keep_w] if isinstance(v, np.ndarray) and v.shape[:1] == res["idx"].shape else v)
+                    for k, v in res.items()}
+            part["idx"] = part["idx"] + s0
+            part["kb"] = kb[res["idx"][keep_w]]
+            parts.append(part)
+            win_all[s0:s0 + end] = win[:end]
+            first_clutter_all[s0:s0 + end] = first_clutter[:end]
+            ncl += float(np.sum(~win[:end]))
+            if sp.lw is not None:
+                kw = res["idx"][keep_w]
+                _merge_widths(wstat.reshape(-1, 3), group[rng][kw, kb[kw]], sp.lw[kw])
+                fc = np.flatnonzero(first_clutter[:end])
+                _merge_widths(wnoise[None, :], np.zeros(fc.size, dtype=np.int64), sp.lw[fc])
+            if keep_w.any():
+                x, P, t_last = part["x_post"][-1], part["P_post"][-1], float(sp.t[res["idx"][keep_w][-1]])
+            s0 += end
+        cat = lambda k: np.concatenate([q_[k] for q_ in parts])  # noqa: E731
+        idx_w = cat("idx")
+        kbw = cat("kb")
+        out = {"t": tp_all[idx_w], "row": idx[idx_w], "cid": cid[idx_w, kbw], "y": cat("y"), "S": cat("S"),
+               "nis_limit": cat("nis_limit"), "x_prior": cat("x_prior"), "P_prior": cat("P_prior"),
+               "x_post": cat("x_post"), "P_post": cat("P_post")}
+        step_of = idx_w                                  # the pulse of each update
+        cut, reason = self._divergence(f, step_of, out, tp_all, tpred, N)
+        keep = np.arange(idx_w.size) if cut is None else np.flatnonzero(step_of <= cut)
+        self._commit(f, {k: v[keep] for k, v in out.items()}, set_id, t_ref, src, slit, tpred)
+        if cut is None:
+            f._wstat[...] = wstat
+            f._wnoise[...] = wnoise
+            f._n_clutter = int(round(ncl))
+        else:
+            last = cut + 1
+            kept = idx_w[keep]
+            lw = np.log(np.where(cand["width"] > 0, cand["width"], np.nan))
+            if getattr(f.settings, "width_test", False):
+                _merge_widths(f._wstat.reshape(-1, 3), group[kept, kbw[keep]], lw[kept])
+                fc = np.flatnonzero(first_clutter_all[:last])
+                _merge_widths(f._wnoise[None, :], np.zeros(fc.size, dtype=np.int64), lw[fc])
+            f._n_clutter += int(np.sum(~win_all[:last]))
+            tr._diverge(float(tp_all[min(cut, N - 1)]), reason)
+            return int(idx[min(cut, N - 1)])
+        return None
+
+    @staticmethod
+    def _fixed_point(sp: "SetPass", ncl0: float, ukf: bool, n_c: int, group: np.ndarray, L):
+        """Iterate associations and filter to the per-pulse filter's fixed point. Returns ``(res, win, kb,
+        first_clutter, settled, p_stable)``: the filter output, winners, their candidate, the pulses whose
+        first association found nothing, whether it settled within :data:`MAX_ITERATIONS`, and otherwise
+        the first pulse whose decision still changed in the last iteration."""
+        f = sp.f
+        N = sp.N
         ncl_before = ncl0 + np.arange(N)          # first guess: nothing associates before (refined below)
         W = np.zeros(0, dtype=np.int64)
         res = sp.filter(np.zeros(N, dtype=bool), np.zeros(N, dtype=np.int64))
+        res["cid"] = np.zeros(0, dtype=np.int64)
+        res["group"] = np.zeros(0, dtype=np.int64)
+        res["nis_limit"] = np.zeros(0)
         deadline = np.zeros(0)
         prev = None
+        prev_dec = None
         reject = np.zeros(N, dtype=bool)
         ukf_priors = None
         stale = np.zeros(0, dtype=np.int64)
+        first_clutter = np.zeros(N, dtype=bool)
+        settled = False
+        p_stable = 0
         for it in range(MAX_ITERATIONS):
-            valid_, kb, cb, sb, yb, Sb = sp.associate(W, res, deadline, ncl_before, n_c)
+            valid_, kb, cb, sb, yb, Sb, lim, first_clutter = sp.associate(W, res, deadline, ncl_before, n_c,
+                                                                          first_clutter)
             win = sp.winners(valid_ & ~reject, cb, sb)
+            dec = np.where(win, cb, -1)
             key = (win.tobytes(), kb[win].tobytes())
             if key == prev and not stale.size and (not ukf or it > 2):
+                settled = True
                 break
+            if prev_dec is not None:
+                ch = np.flatnonzero(dec != prev_dec)
+                p_stable = int(ch[0]) if ch.size else N
+            prev_dec = dec
             res = sp.filter(win, kb, ukf_priors)
             if ukf_priors is not None and not np.all(res["ok"]):
                 reject[res["idx"][~res["ok"]]] = True       # UKF NIS past the gate: no update, clutter
@@ -600,33 +760,21 @@ class _Run:
                 res = sp.filter(win, kb, ukf_priors)
             W = res["idx"]
             res["cid"] = cb[W]
-            deadline = tp_all[W] - yb[W] + np.sqrt(f.gate * Sb[W])
+            res["group"] = group[W, kb[W]]
+            res["nis_limit"] = lim[W]
+            deadline = sp.t[W] - yb[W] + np.sqrt(f.gate * Sb[W])
             xp, Pp = sp.priors(res)
             if ukf:
                 ukf_priors = (xp, Pp)
             ncl_before = ncl0 + np.concatenate([[0], np.cumsum(~win)[:-1]])
             # re-linearise the pulses whose prior moved from their linearisation point
             move = np.abs(xp - sp.lin_x) > L.tol[None, :]
-            stale = np.flatnonzero(np.any(move, axis=1) & cand["valid"].any(axis=1))
+            stale = np.flatnonzero(np.any(move, axis=1) & sp.c["valid"].any(axis=1))
             if stale.size:
                 sp.lin_x[stale] = xp[stale]
                 sp.r[stale], sp.J[stale] = sp._linearise(stale)
-                self.n_relin = getattr(self, "n_relin", 0) + 1
             prev = key
-        self.iterations = getattr(self, "iterations", 0) + it + 1
-        idx_w = res["idx"]
-        out = {"t": tp_all[idx_w], "row": idx[idx_w], "cid": cid[idx_w, kb[idx_w]], "y": res["y"], "S": res["S"],
-               "x_prior": res["x_prior"], "P_prior": res["P_prior"], "x_post": res["x_post"], "P_post": res["P_post"]}
-        step_of = idx_w                                  # the pulse of each update
-        ncl_end = ncl0 + float(np.sum(~win))
-        cut, reason = self._divergence(f, step_of, out, tp_all, tpred, N)
-        keep = np.arange(idx_w.size) if cut is None else np.flatnonzero(step_of <= cut)
-        self._commit(f, {k: v[keep] for k, v in out.items()}, set_id, t_ref, src, slit, tpred)
-        f._n_clutter = int(round(ncl_end))      # (after a divergence: the count at the end of the set)
-        if cut is not None:
-            tr._diverge(float(tp_all[min(cut, N - 1)]), reason)
-            return int(idx[min(cut, N - 1)])
-        return None
+        return res, win, kb, first_clutter, settled, p_stable
 
     def _commit(self, f, out, set_id, t_ref, src, slit, tpred):
         """The updates into the :class:`sq.Filter` (history, Update records, used transits, state)."""
@@ -646,10 +794,18 @@ class _Run:
         Update = sq.Update
         srcs = src[cids].tolist()
         sls = slit[cids].tolist()
-        f.updates.extend(Update(t=t, row=r, set_id=set_id, source=names[s_], slit=l_, innovation_s=y, S_s2=S, nis=v,
-                                k=k_base + j)
-                         for j, (t, r, s_, l_, y, S, v) in enumerate(zip(ts.tolist(), rows.tolist(), srcs, sls,
-                                                                         ys.tolist(), Ss.tolist(), nis.tolist())))
+        lims = out["nis_limit"].tolist()
+        if "nis_limit" in Update.__dataclass_fields__:
+            f.updates.extend(Update(t=t, row=r, set_id=set_id, source=names[s_], slit=l_, innovation_s=y, S_s2=S,
+                                    nis=v, k=k_base + j, nis_limit=lm)
+                             for j, (t, r, s_, l_, y, S, v, lm) in enumerate(zip(ts.tolist(), rows.tolist(), srcs, sls,
+                                                                                 ys.tolist(), Ss.tolist(), nis.tolist(),
+                                                                                 lims)))
+        else:
+            f.updates.extend(Update(t=t, row=r, set_id=set_id, source=names[s_], slit=l_, innovation_s=y, S_s2=S,
+                                    nis=v, k=k_base + j)
+                             for j, (t, r, s_, l_, y, S, v) in enumerate(zip(ts.tolist(), rows.tolist(), srcs, sls,
+                                                                             ys.tolist(), Ss.tolist(), nis.tolist())))
         f._used_t.extend(tpred[cids].tolist())
         f._used_code.extend((src[cids] * 4 + slit[cids]).tolist())
         f.xr = np.array(out["x_post"][-1])
@@ -734,12 +890,24 @@ def sq_bucket(n: int, minimum: int = 512) -> int:
     return size
 
 
+def _merge_widths(stats: np.ndarray, groups: np.ndarray, log_widths: np.ndarray) -> None:
+    """Add log widths to Welford statistics ``(n, mean, M2)`` per group in place (Chan's merge)."""
+    ok = np.isfinite(log_widths)
+    groups, x = groups[ok], log_widths[ok]
+    for g in np.unique(groups):
+        v = x[groups == g]
+        n_b, m_b = float(v.size), float(v.mean())
+        M_b = float(np.sum((v - m_b) ** 2))
+        n_a, m_a, M_a = stats[g]
+        n = n_a + n_b
+        d = m_b - m_a
+        stats[g] = (n, m_a + d * n_b / n, M_a + M_b + d * d * n_a * n_b / n)
+
+
 def scan_supported(settings: "sq.FilterSettings") -> bool:
     """Whether the batched engine implements these settings (else :func:`track_tape_scan` falls back to
-    the per-pulse engine): look-ahead association, no spin-acceleration process noise, no pulse-width
-    likelihood (``width_test``, where the settings have it)."""
-    return (settings.lookahead and settings.process.spin_accel_per_sqrt_s == 0.0
-            and not getattr(settings, "width_test", False))
+    the per-pulse engine): look-ahead association, no spin-acceleration process noise."""
+    return settings.lookahead and settings.process.spin_accel_per_sqrt_s == 0.0
 
 
 def track_tape_scan(tape, config, free: Sequence[str], settings: "sq.FilterSettings | None" = None,
