@@ -164,8 +164,8 @@ def run(args, config, tape) -> int:
 
         noise = replace(noise, **changes)
     term = getattr(args, "terminator_sigma_ms", None)
-    settings = sef.SunEarthSettings.from_config(config, kind=args.filter, process=noise,
-                                                terminator_sigma_s=None if term is None else float(term) * 1e-3)
+    extra = {} if term is None else {"terminator_sigma_s": float(term) * 1e-3}   # default: config's
+    settings = sef.SunEarthSettings.from_config(config, kind=args.filter, process=noise, **extra)
 
     data = seo.read_sun_earth_tape(tape, config)
     params0, cov0, info = initialise(data, config, layout, float(args.inflate))

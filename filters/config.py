@@ -9,7 +9,7 @@ Every key of formats.md section 3 is accepted as written. The project adds
   geostationary sub-satellite point used for parallax and aberration;
 * ``[sensor] type = "sun-earth"``: Explorer XI's sun and earth-horizon
   sensors (seed 000). Its keys are :data:`SUN_EARTH_SENSOR_KEYS` (timing
-  sigmas in ms, the amplitude sigma in cosine units, the fan and field
+  sigmas in ms, the relative amplitude sigma, the fan and field
   geometry, the sun-sensor calibration); slit-scanner keys are refused for
   it and vice versa;
 * ``[orbit]``: Moore's Appendix I mean elements at the tape epoch
@@ -52,7 +52,7 @@ SENSOR_TYPES = ("slit-scanner", "sun-earth")
 SLIT_SENSOR_KEYS = ("gamma_deg", "sigma_deg", "epsilon_deg", "slit_width_arcmin", "field_halfwidth_deg",
                     "transit_sigma_us", "optical_axis_offset_deg")
 SUN_EARTH_SENSOR_KEYS = ("sun_fan_length_deg", "sun_fan_width_deg", "earth_field_radius_deg", "sun_sigma_ms",
-                         "earth_sigma_ms", "amplitude_sigma", "sun_gain", "sun_gain_drift_per_day",
+                         "earth_sigma_ms", "terminator_sigma_ms", "amplitude_sigma", "sun_gain", "sun_gain_drift_per_day",
                          "sun_cal_exponent")
 
 
@@ -71,8 +71,9 @@ class SensorConfig:
     sun_fan_width_deg: float = 10.0
     earth_field_radius_deg: float = 5.0
     sun_sigma_ms: float = 2.0          # solar-transit timing sigma
-    earth_sigma_ms: float = 5.0        # horizon / terminator edge timing sigma
-    amplitude_sigma: float = 0.03      # sun-spike amplitude sigma, in cosine units
+    earth_sigma_ms: float = 5.0        # horizon edge timing sigma
+    terminator_sigma_ms: float = 15.0  # terminator edge timing sigma (a soft edge: twilight)
+    amplitude_sigma: float = 0.03      # sun-spike amplitude sigma, relative (a fraction of the amplitude)
     sun_gain: float = 1.0              # calibration (models.sensors.sun_sensor)
     sun_gain_drift_per_day: float = 0.0
     sun_cal_exponent: float = 1.0

@@ -162,7 +162,7 @@ class SunEarthSettings:
     kind: str = "ekf"                          # "ekf" or "ukf"
     sun_sigma_s: float = 2e-3                  # config [sensor] sun_sigma_ms / 1000
     earth_sigma_s: float = 5e-3                # config [sensor] earth_sigma_ms / 1000
-    amplitude_sigma: float = 0.03              # config [sensor] amplitude_sigma (cosine units)
+    amplitude_sigma: float = 0.03              # config [sensor] amplitude_sigma (relative: sigma in cosine = this x cos)
     terminator_sigma_s: float | None = None    # terminator edges (default earth_sigma_s)
     gate_probability: float = 0.9999           # chi-square gate on the NIS (1 dof): 15.1
     process: SunEarthProcessNoise = field(default_factory=SunEarthProcessNoise)
@@ -173,15 +173,21 @@ class SunEarthSettings:
     @classmethod
     def from_config(cls, config, **kw) -> "SunEarthSettings":
         s = config.sensor
+        kw.setdefault("terminator_sigma_s", s.terminator_sigma_ms * 1e-3)
         return cls(sun_sigma_s=s.sun_sigma_ms * 1e-3, earth_sigma_s=s.earth_sigma_ms * 1e-3,
                    amplitude_sigma=s.amplitude_sigma, **kw)
 
     def terminator_sigma(self) -> float:
         return self.earth_sigma_s if self.terminator_sigma_s is None else self.terminator_sigma_s
 
-    def sigma_of(self, kind: int, channel: int = HORIZON) -> float:
+    def sigma_of(self, kind: int, channel: int = HORIZON, cos_angle: float | None = None) -> float:
+        """Measurement sigma of a row: s for times; for an amplitude, in cosine units, the relative
+        ``amplitude_sigma`` times the cosine the amplitude reads (floored at 0.05), since the
+        amplitude's error is a fraction of it ("a few percent", seed 000)."""
         if int(kind) == KIND_EARTH and int(channel) == TERMINATOR:
             return self.terminator_sigma()
+        if int(kind) == KIND_AMPLITUDE and cos_angle is not None:
+            return self.amplitude_sigma * max(float(cos_angle), 0.05)
         return (self.sun_sigma_s, self.amplitude_sigma, self.earth_sigma_s)[int(kind)]
 
 
@@ -483,9 +489,14 @@ class SunEarthFilter:
         channel = int(rows.channel[i]) if kind == KIND_EARTH else 0
         if kind == KIND_EARTH and channel < 0:
             channel = self.decide_channel(rows, i)
-        R = self.settings.sigma_of(kind, channel) ** 2
         L = self.layout
         q = full_vector(L, self.x, self.fixed)
+        cos_read = None
+        if kind == KIND_AMPLITUDE:
+            gain = q[ALL_PARAMS.index("sun_gain")] * (1.0 + q[ALL_PARAMS.index("sun_gain_drift_per_day")]
+                                                       * float(rows.t[i]) / 86400.0)
+            cos_read = float(rows.amplitude[i]) / gain
+        R = self.settings.sigma_of(kind, channel, cos_read) ** 2
         args = self._row_args(rows, i)
         jac_kernel, sigma_kernel = _kernels(*kernel_key(kind, channel), L.free, self.model)
         x_prior, P_prior = self.x, self.P

@@ -144,7 +144,7 @@ def noisy_rows(rng, events, sun_unit, orbit, settings: SunEarthSettings) -> SunE
     """Rows with the settings' noise: spike time, amplitude at the observed spike, edge time."""
     t_sun, cos_sun, t_earth = events
     ts = t_sun + settings.sun_sigma_s * rng.standard_normal(t_sun.size)
-    amp = cos_sun + settings.amplitude_sigma * rng.standard_normal(t_sun.size)   # gain 1, exponent 1
+    amp = cos_sun * (1.0 + settings.amplitude_sigma * rng.standard_normal(t_sun.size))   # gain 1, exponent 1; relative noise
     te = t_earth + settings.earth_sigma_s * rng.standard_normal(t_earth.size)
     t = np.concatenate([ts, ts, te])
     kind = np.concatenate([np.full(ts.size, KIND_SUN), np.full(ts.size, KIND_AMPLITUDE), np.full(te.size, KIND_EARTH)])
