@@ -1,0 +1,149 @@
+"""The batched whole-tape engine (filters.scan_filter) against the per-pulse filter (issue 5, speed).
+
+References: the per-pulse EKF/UKF of filters.sequential on the same seeded ats3-day269 pass (the
+engine must reproduce its associations and estimates), the batch solver on the same associated pulses,
+the truth labels of the simulation (noise pulses among the updates against the Poisson bound of noise
+falling inside the gates), numpy/LAPACK for the vectorised linear algebra and the jax implementation of
+the crossing azimuths.
+"""
+import dataclasses
+
+import numpy as np
+import pytest
+from scipy.stats import poisson
+
+from filters import batch
+from filters import scan_filter as sf
+from filters import sequential as sq
+from filters.cli import simulation_to_tape
+from filters.config import load_config
+from filters.scenarios import load_scenario
+from models.attitude import FixedAxis
+from models.paths import data_dir
+from models.simulator import simulate
+
+CONFIG = data_dir() / "sensors" / "ats3-scns.toml"
+FREE = ["xi1_deg", "xi2_deg", "s0_deg", "sdot_deg_s", "sddot_deg_s2", "sigma_deg", "epsilon_deg"]
+
+
+def _sim(seed, **changes):
+    scenario = dataclasses.replace(load_scenario("ats3-day269"), n_sets=2, **changes)
+    sim = simulate(scenario, seed)
+    cfg = load_config(CONFIG)
+    src, sl = list(sim.source), np.asarray(sim.slit)
+    init = sq.batch_initializer(cfg, FREE, labels=lambda rows: ([src[i] for i in rows], sl[rows]))
+    return sim, simulation_to_tape(scenario, sim), cfg, init
+
+
+def _d(k, a, b):
+    return float(sq.wrap180(a - b)) if k == "s0_deg" else a - b
+
+
+@pytest.fixture(scope="module")
+def runs():
+    """Seeded 2-set pass, labels + batch acquisition, diffuse prior (1e4 x the first set's covariance):
+    both engines, EKF and UKF."""
+    sim, tape, cfg, init = _sim(2691)
+    out = {}
+    for kind in ("ekf", "ukf"):
+        st = sq.FilterSettings(kind=kind, process=sq.ProcessNoise.none())
+        out[kind] = (sq.track_tape(tape, cfg, FREE, st, initializer=init, inflate=1e4),
+                     sf.track_tape_scan(tape, cfg, FREE, st, initializer=init, inflate=1e4, smooth=True))
+    return sim, tape, cfg, out
+
+
+def test_same_estimates_and_associations_as_per_pulse(runs):
+    *_, out = runs
+    for kind, (ref, res) in out.items():
+        rows_ref = [u.row for u in ref.updates]
+        rows = [u.row for u in res.updates]
+        differ = len(set(rows_ref) ^ set(rows))
+        assert differ <= 0.002 * len(rows_ref), f"{kind}: {differ} associations differ of {len(rows_ref)}"
+        sig = ref.sigma()
+        for k in FREE:
+            d = _d(k, res.parameters[k], ref.parameters[k]) / sig[k]
+            assert abs(d) < 0.05, f"{kind} {k}: scan - per-pulse = {d:.4f} sigma"
+            r = res.sigma()[k] / sig[k]
+            assert abs(r - 1) < 1e-3, f"{kind} {k}: sigma ratio {r:.5f}"
+        nis_ref = np.array([u.nis for u in ref.updates])
+        nis = np.array([u.nis for u in res.updates])
+        assert abs(nis.mean() - nis_ref.mean()) < 0.01, f"{kind}: mean NIS {nis.mean():.4f} vs {nis_ref.mean():.4f}"
+
+
+def test_agrees_with_batch_on_same_pulses(runs):
+    sim, tape, cfg, out = runs
+    truth = {k: v for k, v in sim.truth["parameters"].items() if k not in ("ra_deg", "dec_deg")}
+    for kind, (_, res) in out.items():
+        sources = [None] * len(tape)
+        slits = np.zeros(len(tape), dtype=np.int64)
+        for u in res.updates:
+            sources[u.row], slits[u.row] = u.source, u.slit
+        obs = batch.observations_from_labels(tape, sources, slits, cfg, skip=())
+        sol = batch.solve(obs, truth, FREE, sigma_us=cfg.sensor.transit_sigma_us, reject_k=None)
+        for k in FREE:
+            s = sol.sigma_apriori[k]
+            d = _d(k, res.parameters[k], sol.parameters[k]) / s
+            ds = _d(k, res.smoothed_parameters[k], sol.parameters[k]) / s
+            # diffuse prior, no process noise: the filter reaches the batch optimum (as tests/test_sequential.py)
+            assert abs(d) < 0.2, f"{kind} {k}: filter - batch = {d:.3f} sigma"
+            assert abs(ds) < 0.05, f"{kind} {k}: smoother - batch = {ds:.3f} sigma"
+
+
+def test_covariances_symmetric_positive_definite(runs):
+    *_, out = runs
+    for kind, (_, res) in out.items():
+        P = np.array(res.filter._raw["P_post"][1:])
+        scale = np.sqrt(np.einsum("kii->ki", P))
+        C = P / scale[:, :, None] / scale[:, None, :]          # correlation matrices
+        asym = float(np.max(np.abs(C - np.swapaxes(C, 1, 2))))
+        lam = float(np.min(np.linalg.eigvalsh(C)))
+        assert asym < 1e-12, f"{kind}: asymmetry {asym:.2e}"
+        assert lam > 0, f"{kind}: smallest correlation eigenvalue {lam:.3e} over {len(P)} updates"
+
+
+def test_noise_pulses_do_not_update_beyond_the_gate_rate():
+    """50 extra noise pulses/s (Poisson): a noise pulse can update only when it falls inside the acceptance
+    region of a tracked transit, ``2 sqrt(NIS_limit S)`` wide in time, at rate 50/s. Transits whose own pulse
+    was missed have gates too: the tracked (source, slit) are detected with P_D >= 0.5 (the rare-source
+    posterior test drops the others), so there are at most twice as many gates as updates. Bound: the
+    0.999 Poisson quantile of ``2 x 50/s x sum 2 sqrt(limit S)``."""
+    sim, tape, cfg, init = _sim(4242, noise_rate_hz=28.5 + 50.0)
+    st = sq.FilterSettings(kind="ekf", process=sq.ProcessNoise.none())
+    for res in (sf.track_tape_scan(tape, cfg, FREE, st, initializer=init, inflate=100.0),):
+        noise = sum(1 for u in res.updates if sim.source[u.row] is None)
+        width = sum(2.0 * np.sqrt(min(u.nis_limit, res.filter.gate) * u.S_s2) for u in res.updates)
+        mu = 2.0 * (28.5 + 50.0) * width
+        bound = poisson.ppf(0.999, mu)
+        assert noise <= bound, f"{noise} noise updates of {len(res.updates)}, bound {bound:.0f} (mean {mu:.1f})"
+        assert len(res.updates) > 1000, f"only {len(res.updates)} updates"
+
+
+def test_vectorised_pieces_match_references():
+    rng = np.random.default_rng(3)
+    A = rng.normal(size=(40, 7, 7))
+    M = A @ np.swapaxes(A, 1, 2) + 0.1 * np.eye(7)
+    scale = np.logspace(-5, 3, 7)
+    M = M * scale[None, :, None] * scale[None, None, :]
+    ref = np.linalg.inv(M)
+    err = np.max(np.abs(sf.inv_spd(M) - ref) / np.sqrt(np.einsum("kii,kjj->kij", ref, ref)))
+    assert err < 1e-9, f"inv_spd: {err:.2e}"
+    Lr = np.linalg.cholesky(M)
+    err = np.max(np.abs(sf.cholesky_lower(M) - Lr)) / np.max(np.abs(Lr))
+    assert err < 1e-12, f"cholesky_lower: {err:.2e}"
+    # numpy crossing azimuths against the scanner's own (jax) closed form
+    from models.sensors.slit_scanner import SlitScanner
+
+    cfg = load_config(CONFIG)
+    s = cfg.sensor
+    sensor = SlitScanner(slit_width_arcmin=s.slit_width_arcmin, field_halfwidth_deg=s.field_halfwidth_deg,
+                         optical_axis_offset_deg=s.optical_axis_offset_deg, transit_sigma_us=s.transit_sigma_us)
+    p = {**FixedAxis.defaults, "xi1_deg": 3.0, "xi2_deg": -2.0, "sigma_deg": 62.0, "gamma_deg": 1.5,
+         "epsilon_deg": 0.3}
+    d = rng.normal(size=(300, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    s_ref, _, vis_ref = sensor.crossing_azimuths_deg(p, d)
+    s_np, vis = sf.crossing_azimuths_deg(sensor, p, d)
+    assert np.array_equal(vis, vis_ref), "visibility differs"
+    assert vis.any(), "no visible crossing in the sample"
+    diff = np.max(np.abs(sq.wrap180(s_np - s_ref))[vis])
+    assert diff < 1e-9, f"crossing azimuths differ by {diff:.2e} deg"
