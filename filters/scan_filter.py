@@ -211,24 +211,22 @@ def _kf_kernel(n: int):
     if key not in _KERNELS:
         from models.jaxconfig import jax, jnp
 
-        eye = jnp.eye(n)
-
         def step(carry, inp):
             dx, P, q = carry
             H, z, R, dt = inp
             Pp = P + jnp.diag(q * dt)
-            PH = Pp @ H
-            S = H @ PH + R
+            PH = jnp.sum(Pp * H[None, :], axis=1)
+            S = jnp.sum(H * PH) + R
             K = PH / S
-            A = eye - K[:, None] * H[None, :]
-            Pn = A @ Pp @ A.T + R * K[:, None] * K[None, :]
+            # Joseph form (I - K H) P (I - K H)^T + R K K^T, expanded: P - K PH^T - PH K^T + S K K^T
+            Pn = Pp - K[:, None] * PH[None, :] - PH[:, None] * K[None, :] + S * K[:, None] * K[None, :]
             Pn = 0.5 * (Pn + Pn.T)
-            dxn = dx + K * (z - H @ dx)
+            dxn = dx + K * (z - jnp.sum(H * dx))
             return (dxn, Pn, q), (dx, Pp, dxn, Pn)
 
         @jax.jit
         def run(P0, q, H, z, R, dt):
-            _, out = jax.lax.scan(step, (jnp.zeros(n), P0, q), (H, z, R, dt), unroll=4)
+            _, out = jax.lax.scan(step, (jnp.zeros(n), P0, q), (H, z, R, dt), unroll=8)
             return out
 
         _KERNELS[key] = run
@@ -314,23 +312,56 @@ class SetPass:
         self.qfix, self.t_ref, self.free_cols = qfix, t_ref, free_cols
         self.lin_fn = lin_fn
         self.qdiag = f._qdiag
+        self.c = cand = dict(cand)
         N, K = cand["cid"].shape
         self.N, self.K = N, K
         self.lin_x = np.broadcast_to(x0, (N, self.n)).copy()
+        self.r = np.zeros((N, K))
+        self.J = np.zeros((N, K, self.n))
+        # linearise the nearest candidate of each pulse, then only the candidates that can enter its window:
+        # |predicted - t| within 1.2 max(window_min, 6 sqrt(S0)) + 5 sqrt(S0) (S0 under the set's first prior,
+        # which only shrinks within a set; 5 sqrt(S0) bounds how far the prediction moves meanwhile)
+        ar = np.arange(N)
+        k0 = cand["k0"]
+        near = cand["valid"][ar, k0]
+        rows = np.flatnonzero(near)
+        if rows.size:
+            r0, J0 = self._linearise_pairs(rows, k0[rows])
+            self.r[rows, k0[rows]], self.J[rows, k0[rows]] = r0, J0
+            P = P0[None] + self.qdiag[None, :, None] * np.eye(self.n)[None] * np.abs(t[rows] - t_last)[:, None, None]
+            S0 = np.einsum("ai,aij,aj->a", J0, P, J0) + f.R
+            w0 = np.maximum(f.settings.window_min_s, 6.0 * np.sqrt(S0))
+            reach = np.zeros(N)
+            reach[rows] = 1.2 * w0 + 5.0 * np.sqrt(S0)
+            gap = np.abs(cand["tpred"] - t[:, None])
+            cand["valid"] = cand["valid"] & (gap <= reach[:, None])
+            cand["valid"][rows, k0[rows]] = True
+        else:
+            cand["valid"] = cand["valid"] & False
+        other = cand["valid"].copy()
+        other[ar, k0] = False
+        i, k = np.nonzero(other)
+        if i.size:
+            self.r[i, k], self.J[i, k] = self._linearise_pairs(i, k)
         self.lw = None
         if getattr(f.settings, "width_test", False) and cand.get("width") is not None:
             with np.errstate(divide="ignore", invalid="ignore"):
                 wd = cand["width"]
                 self.lw = np.where(wd > 0, np.log(np.where(wd > 0, wd, 1.0)), np.nan)
         self.win_group = np.zeros(0, dtype=np.int64)
-        self.r, self.J = self._linearise(np.arange(N))
 
-    def _linearise(self, rows):
-        K, n = self.K, self.n
-        x = np.repeat(self.lin_x[rows], K, axis=0)
-        r, J = self.lin_fn(n, self.free_cols, self.qfix, x, np.repeat(self.t[rows] - self.t_ref, K),
-                           self.c["dirs"][rows].reshape(-1, 3), self.c["slit"][rows].reshape(-1))
-        return r.reshape(-1, K), J.reshape(-1, K, n)
+    def _linearise_pairs(self, rows, ks):
+        """Residual and gradient of candidates ``(rows, ks)`` at the rows' linearisation points."""
+        return self.lin_fn(self.n, self.free_cols, self.qfix, self.lin_x[rows], self.t[rows] - self.t_ref,
+                           self.c["dirs"][rows, ks], self.c["slit"][rows, ks])
+
+    def relinearise(self, rows):
+        """Re-linearise the valid candidates of ``rows`` at their current ``lin_x``."""
+        sub = np.zeros(self.N, dtype=bool)
+        sub[rows] = True
+        i, k = np.nonzero(self.c["valid"] & sub[:, None])
+        if i.size:
+            self.r[i, k], self.J[i, k] = self._linearise_pairs(i, k)
 
     # ------------------------------------------------------------------
     def decide(self, xp, Pp, ncl_before, first_win, limit, wl):
@@ -647,7 +678,8 @@ class _Run:
         if n_c:
             group = src[cid] * 3 + slit[cid] - 1
         cand = {"cid": cid[:N], "valid": valid[:N], "k0": k0[:N], "dirs": cand_dirs[:N], "slit": cand_slit[:N],
-                "logp": logp[:N], "group": group, "width": np.asarray(self.tape.width, dtype=float)[idx]}
+                "logp": logp[:N], "group": group, "width": np.asarray(self.tape.width, dtype=float)[idx],
+                "tpred": tpred[cid] if n_c else np.zeros((N, K))}
         free_cols = tuple(sq.PARAM_ORDER.index(k) for k in L.free)
         qfix = np.array([float(lin.chain[sq.CHAIN.index(k)]) if k in sq.CHAIN else float(p[k]) for k in sq.PARAM_ORDER])
         ukf = f.settings.kind == "ukf"
@@ -725,7 +757,9 @@ class _Run:
         the first pulse whose decision still changed in the last iteration."""
         f = sp.f
         N = sp.N
-        ncl_before = ncl0 + np.arange(N)          # first guess: nothing associates before (refined below)
+        # first guess of the clutter counts: the rate measured so far (refined by the iteration)
+        rate0 = f.clutter_rate_hz(float(sp.t[0])) if f._t_first is not None else 30.0
+        ncl_before = ncl0 + rate0 * (sp.t - sp.t[0])
         W = np.zeros(0, dtype=np.int64)
         res = sp.filter(np.zeros(N, dtype=bool), np.zeros(N, dtype=np.int64))
         res["cid"] = np.zeros(0, dtype=np.int64)
@@ -772,7 +806,7 @@ class _Run:
             stale = np.flatnonzero(np.any(move, axis=1) & sp.c["valid"].any(axis=1))
             if stale.size:
                 sp.lin_x[stale] = xp[stale]
-                sp.r[stale], sp.J[stale] = sp._linearise(stale)
+                sp.relinearise(stale)
             prev = key
         return res, win, kb, first_clutter, settled, p_stable
 

@@ -11,6 +11,10 @@
 * Speed: pulses per second through the EKF whole tape and one pulse at a time (``Tracker.push``), UKF,
   association included, initialisation excluded (``initial=``); the peer: filterpy's
   UnscentedKalmanFilter with plain numpy fx/hx of the same model on the same associated pulses.
+* Scan engine (:mod:`filters.scan_filter`, the whole-tape path): pulses per second for EKF and UKF on
+  the same 4-set tape and on the scenario's 8 sets, association and sky included, initialisation
+  excluded, against the per-pulse engine's estimates in the same run (max |difference| in sigma, rows
+  associated differently) and the filterpy peer's updates per second.
 """
 from __future__ import annotations
 
@@ -268,10 +272,47 @@ def filterpy_peer(sp, tape, cfg, initial, alpha=None):
             "updates": len(jobs)}
 
 
+def scan_speed(seed=7, repeats=3, n_sets=(4, 8)):
+    """The whole-tape scan engine: pulses per second (best of ``repeats`` after a warm-up for the jit
+    compilations), association and sky directions included, initialisation excluded (``initial=`` from set
+    1's batch solution, its sources and detection counts), and its agreement with the per-pulse engine on
+    the same tape: max |scan - per-pulse| / sigma over the free parameters and the rows associated
+    differently."""
+    from filters import scan_filter as sf
+    from filters import sequential as sq
+
+    out = {}
+    for ns in n_sets:
+        sim, tape, cfg = _sim(ns, seed)
+        init = _labels_init(cfg, sim)
+        rows = np.flatnonzero(tape.set_id == 1)
+        (p, cov), info = init(tape.select(rows), rows)
+        initial = (p, cov, info["sources"], info["counts"])
+        n_p = int(np.sum(tape.kind == "pulse"))
+        for kind in ("ekf", "ukf"):
+            settings = sq.FilterSettings(kind=kind)
+            ref = sq.track_tape(tape, cfg, FREE, settings, initial=initial)
+            sf.track_tape_scan(tape, cfg, FREE, settings, initial=initial)          # warm-up (jit)
+            best = np.inf
+            for _ in range(repeats):
+                t0 = time.perf_counter()
+                res = sf.track_tape_scan(tape, cfg, FREE, settings, initial=initial)
+                best = min(best, time.perf_counter() - t0)
+            sig = ref.sigma()
+            diff = max(abs(_d(k, res.parameters[k], ref.parameters[k])) / sig[k] for k in FREE)
+            rows_ref = {u.row for u in ref.updates}
+            rows_scan = {u.row for u in res.updates}
+            out[(ns, kind)] = {"pulses": n_p, "pulses_per_s": n_p / best, "updates": len(res.updates),
+                               "updates_per_s": len(res.updates) / best, "max_diff_sigma": diff,
+                               "rows_differ": len(rows_ref ^ rows_scan)}
+    return out
+
+
 def _speed_rows():
     sp, tape, cfg, initial = speed()
     peer = filterpy_peer(sp, tape, cfg, initial)
     peer["max_diff_sigma_alpha_0.1"] = filterpy_peer(sp, tape, cfg, initial, alpha=0.1)["max_diff_sigma"]
+    peer["scan"] = scan_speed()
     return sp, peer
 
 
@@ -283,7 +324,11 @@ def main():
         print(f"agreement {k}: {sets} sets, {n} updates: filter max |d|/sigma {f:.4f}, smoother {s:.4f}")
     sp, peer = _speed_rows()
     print("speed", {k: v for k, v in sp.items() if not k.endswith("_tracker")})
-    print("filterpy peer", peer)
+    print("filterpy peer", {k: v for k, v in peer.items() if k != "scan"})
+    for (ns, kind), r in peer["scan"].items():
+        print(f"scan engine {kind} {ns} sets: {r['pulses_per_s']:.0f} pulses/s ({r['pulses']} pulses, "
+              f"{r['updates']} updates), vs per-pulse max {r['max_diff_sigma']:.4f} sigma, {r['rows_differ']} rows "
+              f"differ; filterpy peer ratio {r['updates_per_s'] / peer['peer_updates_per_s']:.1f} x")
     print("robustness", robustness())
     print("consistency", consistency(passes))
 
@@ -310,6 +355,14 @@ def bench_sequential():
                  f"{peer['speedup']:.1f} x ({peer['ours_updates_per_s']:.0f} vs {peer['peer_updates_per_s']:.0f} updates/s)",
                  f"final estimates differ by {peer['max_diff_sigma']:.2f} sigma at alpha 1e-3 (filterpy's "
                  f"sigma-point prediction loses precision), {peer['max_diff_sigma_alpha_0.1']:.4f} at 0.1", "report"))
+    for ns in sorted({k[0] for k in peer["scan"]}):
+        e, u = peer["scan"][(ns, "ekf")], peer["scan"][(ns, "ukf")]
+        rows.append((f"Tracking speed, whole tape, scan engine ({ns} sets; EKF / UKF)",
+                     f"{e['pulses_per_s']:.0f} / {u['pulses_per_s']:.0f} pulses/s",
+                     f"filters.scan_filter, association and sky included, initialisation excluded; vs per-pulse "
+                     f"max {max(e['max_diff_sigma'], u['max_diff_sigma']):.4f} sigma, "
+                     f"{e['rows_differ'] + u['rows_differ']} rows associated differently; UKF vs filterpy "
+                     f"{u['updates_per_s'] / peer['peer_updates_per_s']:.1f} x (updates/s)", ">= 200,000 / 50,000"))
     rb = robustness()
     rows.append(("Robustness: 30 s gap, spin rate 0.5 % wrong, 300 noise pulses/s",
                  f"final NEES {rb['wrong spin']['nees']:.1f} (clean start {rb['clean']['nees']:.1f}), "
