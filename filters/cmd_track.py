@@ -5,6 +5,7 @@
     spintrack track TAPE --config CFG --filter ekf|ukf --out SOLUTION.json
                     [--stream] [--smooth] [--truth TRUTH.json] [--free a,b,c]
                     [--axis-noise ARCSEC_PER_SQRT_H] [--labels-from-truth]
+                    [--engine scan|per-pulse]
 
 ``TAPE`` may be ``-``: rows are read from standard input as they arrive
 (:func:`filters.tape.iter_tape`); a line that does not parse is reported on
@@ -16,7 +17,10 @@ and its 1-sigma). The final estimate is referred back to the tape epoch
 ``consistency`` block (:mod:`filters.consistency`); ``--truth`` adds NEES
 against a simulation truth (and, with ``--labels-from-truth``, initialises
 from its labels instead of identification). Default free set: the
-configuration's ``[solve] free`` plus ``sddot_deg_s2``. Importing this
+configuration's ``[solve] free`` plus ``sddot_deg_s2``. A tape file (without
+``--stream``) can run through the batched whole-tape engine with ``--engine scan``
+(:mod:`filters.scan_filter`, the same associations and estimates as the per-pulse
+filter); the solution records the engine. Importing this
 module does not import jax.
 """
 from __future__ import annotations
@@ -47,6 +51,10 @@ def register(subparsers) -> None:
                    help="initial covariance = batch covariance of the first data set times this (default 100)")
     p.add_argument("--aem", help="also write a CCSDS AEM (KVN, SPIN) of the final estimate over the pass")
     p.add_argument("--aem-step", type=float, default=1.0, help="AEM sample step in seconds (default 1)")
+    p.add_argument("--engine", choices=("scan", "per-pulse"), default="per-pulse",
+                   help="'per-pulse' (default) or 'scan': the batched whole-tape engine for a tape file "
+                        "(association and filter batched per data set, the same associations and estimates); "
+                        "--stream and '-' run per pulse")
     p.set_defaults(func=cmd_track)
 
 
@@ -148,20 +156,29 @@ def cmd_track(args) -> int:
         print(f"spintrack: track: {e['event']} at t={e['t']:.3f} s {e.get('how', e.get('reason', ''))}",
               file=sys.stderr, flush=True)
 
-    tr = sq.Tracker(epoch, config, layout.free, settings, initializer=init, inflate=args.inflate,
-                    rotation=rotation, on_update=on_update, on_event=on_event)
-    if rows is None:
-        for i, (sid, t, kind, w) in enumerate(zip(tape.set_id.tolist(), tape.t.tolist(), tape.kind.tolist(),
-                                                  tape.width.tolist())):
-            tr.push(sid, t, kind, w, i)
-    else:
-        i = 0
-        for row in rows:
-            tr.push(row.set_id, row.t, row.kind, row.width, i)
-            i += 1
-    tr.finish()
+    engine = args.engine
+    if engine == "scan" and (args.stream or rows is not None):
+        raise UsageError("--engine scan needs a tape file without --stream (it processes whole data sets)")
     try:
-        res = sq.result_of(tr, smooth=args.smooth)
+        if engine == "scan":
+            from filters.scan_filter import track_tape_scan
+
+            res = track_tape_scan(tape, config, layout.free, settings, initializer=init, inflate=args.inflate,
+                                  smooth=args.smooth, rotation=rotation, on_event=on_event)
+        else:
+            tr = sq.Tracker(epoch, config, layout.free, settings, initializer=init, inflate=args.inflate,
+                            rotation=rotation, on_update=on_update, on_event=on_event)
+            if rows is None:
+                for i, (sid, t, kind, w) in enumerate(zip(tape.set_id.tolist(), tape.t.tolist(),
+                                                          tape.kind.tolist(), tape.width.tolist())):
+                    tr.push(sid, t, kind, w, i)
+            else:
+                i = 0
+                for row in rows:
+                    tr.push(row.set_id, row.t, row.kind, row.width, i)
+                    i += 1
+            tr.finish()
+            res = sq.result_of(tr, smooth=args.smooth)
     except RuntimeError as exc:
         raise InputError(args.tape if args.tape != "-" else "<stdin>", None, str(exc)) from None
 
@@ -193,6 +210,7 @@ def cmd_track(args) -> int:
     doc["divergences"] = sum(1 for e in res.events if e["event"] == "divergence")
     doc["n_noise"] = res.n_noise
     doc["gentime_refreshes"] = res.n_refresh
+    doc["engine"] = engine
     doc["process_noise"] = {"axis_arcsec_per_sqrt_h": noise.axis_arcsec_per_sqrt_h,
                             "slit_arcsec_per_sqrt_h": noise.slit_arcsec_per_sqrt_h}
     write_solution(args.out, doc)

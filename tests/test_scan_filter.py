@@ -147,3 +147,29 @@ def test_vectorised_pieces_match_references():
     assert vis.any(), "no visible crossing in the sample"
     diff = np.max(np.abs(sq.wrap180(s_np - s_ref))[vis])
     assert diff < 1e-9, f"crossing azimuths differ by {diff:.2e} deg"
+
+
+def test_track_cli_engines_agree(runs, tmp_path):
+    """``spintrack track --engine scan`` writes the same solution as the per-pulse engine (in its sigmas),
+    and records the engine."""
+    import json
+
+    from filters.cli import main, truth_document, write_json
+    from filters.tape import write_tape
+
+    sim, tape, cfg, _ = runs
+    write_tape(tmp_path / "tape.csv", tape)
+    write_json(tmp_path / "truth.json", truth_document(sim))
+    docs = {}
+    for engine in ("scan", "per-pulse"):
+        out = tmp_path / f"{engine}.json"
+        assert main(["track", str(tmp_path / "tape.csv"), "--config", str(CONFIG), "--free", ",".join(FREE),
+                     "--truth", str(tmp_path / "truth.json"), "--labels-from-truth", "--engine", engine,
+                     "--out", str(out)]) == 0
+        docs[engine] = json.loads(out.read_text())
+    a, b = docs["scan"], docs["per-pulse"]
+    assert a["engine"] == "scan" and b["engine"] == "per-pulse"
+    assert a["n_used"] == b["n_used"], (a["n_used"], b["n_used"])
+    for k in FREE:
+        d = _d(k, a["filter_parameters"][k], b["filter_parameters"][k]) / b["filter_sigma"][k]
+        assert abs(d) < 0.05, f"{k}: scan - per-pulse = {d:.4f} sigma"
