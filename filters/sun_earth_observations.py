@@ -156,8 +156,10 @@ def sensor_parameters(config) -> dict:
 def build_observations(data: SunEarthTape, config, earth_channels=None, use_amplitudes: bool = True):
     """:class:`filters.batch.Observations` for Appendix IV: per spike a sun-time row
     (sigma ``sun_sigma_ms``) and, if the amplitude is present, an amplitude row
-    (sigma ``amplitude_sigma`` in cosine units); per edge a horizon or terminator
-    row (``earth_channels``: 0/1 per edge, default all horizon; sigma ``earth_sigma_ms``)."""
+    (sigma in cosine units ``amplitude_sigma`` x the cosine the amplitude reads with the configured
+    calibration, floored at 0.05: the amplitude's error is relative, "a few percent"); per edge a
+    horizon or terminator row (``earth_channels``: 0/1 per edge, default all horizon; sigma
+    ``earth_sigma_ms``, ``terminator_sigma_ms`` on the terminator)."""
     from models.sensors.earth_sensor import TERMINATOR
 
     s = config.sensor
@@ -169,8 +171,10 @@ def build_observations(data: SunEarthTape, config, earth_channels=None, use_ampl
     vec = np.concatenate([data.sun_at_spike, data.sun_at_spike[ia], data.earth_vector])
     kind = np.concatenate([np.full(ns, batch.KIND_SUN_TIME), np.full(ia.size, batch.KIND_SUN_AMPLITUDE),
                            np.where(ch == TERMINATOR, batch.KIND_EARTH_TERMINATOR, batch.KIND_EARTH_HORIZON)])
-    sigma = np.concatenate([np.full(ns, s.sun_sigma_ms * 1e-3), np.full(ia.size, s.amplitude_sigma),
-                            np.full(ne, s.earth_sigma_ms * 1e-3)])
+    gain = s.sun_gain * (1.0 + s.sun_gain_drift_per_day * data.t_sun[ia] / 86400.0)
+    cos_read = np.clip(data.amplitude[ia] / gain, 0.05, None) ** (1.0 / s.sun_cal_exponent)
+    sigma = np.concatenate([np.full(ns, s.sun_sigma_ms * 1e-3), s.amplitude_sigma * cos_read,
+                            np.where(ch == TERMINATOR, s.terminator_sigma_ms, s.earth_sigma_ms) * 1e-3])
     target = np.concatenate([np.zeros(ns), data.amplitude[ia], np.zeros(ne)])
     extra = np.concatenate([np.zeros((ns + ia.size, 3)), data.sun_at_edge])
     rows = np.concatenate([data.row_sun, data.row_sun[ia], data.row_earth])
@@ -340,6 +344,8 @@ class SunEarthSolution:
     initial: dict
     observations: object             # the final batch.Observations
     stable: bool = True              # the final solution classifies every edge as used
+    n_grazing: int = 0               # earth edges left out as grazing (drop_grazing_edges)
+    n_ambiguous: int = 0             # earth edges left out as ambiguous (channel still changing)
 
 
 def solve_tape(data: SunEarthTape, config, params0=None, free=None, reject_k: float | None = 2.0,
@@ -362,6 +368,7 @@ def solve_tape(data: SunEarthTape, config, params0=None, free=None, reject_k: fl
     channels, _ = classify_earth_edges(params, data, model)
     changed = []
     passes = 0
+    flipped = np.zeros(channels.size, dtype=bool)
     for passes in range(1, max_passes + 1):
         obs = build_observations(data, config, channels, use_amplitudes)
         # the classification passes use the horizon edges only: the terminator residual is only piecewise
@@ -374,17 +381,55 @@ def solve_tape(data: SunEarthTape, config, params0=None, free=None, reject_k: fl
         new, _ = classify_earth_edges(params, data, model)
         n_changed = int(np.sum(new != channels))
         changed.append(n_changed)
+        flipped = new != channels
         channels = new
         if n_changed == 0:
             break
+    # edges still changing channel after the last pass swing between the two as the fit moves: both
+    # channels explain them within the noise (near the limb-terminator junction), so they are left out
+    ambiguous = flipped if changed and changed[-1] else np.zeros(channels.size, dtype=bool)
     obs = build_observations(data, config, channels, use_amplitudes)
+    if ambiguous.any():
+        obs = obs.select(~np.isin(obs.row, data.row_earth[ambiguous]))
+    obs, n_grazing = drop_grazing_edges(obs, params, free, model)
     sol = batch.solve(obs, params, free, model=model, reject_k=reject_k, xtol=xtol, **solve_kw)
+    if n_grazing:
+        sol.warnings.append(f"{n_grazing} grazing earth edge(s) left out (time ill-defined: the field's edge "
+                            f"nearly tangent to the horizon or terminator)")
+    if ambiguous.any():
+        sol.warnings.append(f"{int(ambiguous.sum())} earth edge(s) left out as ambiguous (horizon or terminator "
+                            f"within the noise: their channel still changed after {passes} passes)")
     final, _ = classify_earth_edges(sol.parameters, data, model)
-    stable = bool(np.all(final == channels))
+    stable = bool(np.all((final == channels) | ambiguous))
     if not stable:
         sol.warnings.append(f"horizon/terminator decision not stable: {int(np.sum(final != channels))} edge(s) "
                             f"change channel at the final solution")
     n_term = int(np.sum(channels == 1))
     return SunEarthSolution(solution=sol, channels=channels, classification_passes=passes, changed_per_pass=changed,
                             n_terminator=n_term, n_horizon=int(channels.size - n_term), initial=dict(params0),
-                            observations=obs, stable=stable)
+                            observations=obs, stable=stable, n_grazing=n_grazing,
+                            n_ambiguous=int(ambiguous.sum()))
+
+
+GRAZING_FACTOR = 30.0
+
+
+def drop_grazing_edges(obs, params, free, model=ExplorerSpin):
+    """Leave out earth edges whose time is ill-defined: where the field's edge meets the horizon
+    or terminator almost tangentially, dg/dt -> 0 and the time residual ``g / (dg/dt)`` has a
+    Jacobian (per sigma) far above its kind's typical one; one such row (seen: 2e4 x the median)
+    dominates the normal matrix and leaves the rest rank deficient. Rows whose weighted Jacobian
+    norm exceeds :data:`GRAZING_FACTOR` x the median of their kind are dropped: ``(obs, n_dropped)``."""
+    earth = np.isin(obs.kind, (batch.KIND_EARTH_HORIZON, batch.KIND_EARTH_TERMINATOR))
+    if not earth.any():
+        return obs, 0
+    _, J, _ = batch.residuals_and_jacobian(obs, params, free, model=model)
+    norm = np.linalg.norm(J / np.asarray(obs.sigma)[:, None], axis=1)
+    keep = np.ones(len(obs), dtype=bool)
+    for k in (batch.KIND_EARTH_HORIZON, batch.KIND_EARTH_TERMINATOR):
+        rows = obs.kind == k
+        if rows.sum() >= 5:
+            keep &= ~(rows & (norm > GRAZING_FACTOR * np.median(norm[rows])))
+        keep &= np.isfinite(norm) | ~rows
+    n = int((~keep).sum())
+    return (obs.select(keep) if n else obs), n

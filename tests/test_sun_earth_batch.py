@@ -49,8 +49,9 @@ def simulate_tape(truth, config, t_end_s, seed, epoch=EPOCH, chunk_s=600.0):
         C += [np.full(sp["t"].size, -1), ed["channel"]]
     t, k, amp, ch = (np.concatenate(x) for x in (T, K, A, C))
     is_sun = k == "sun"
-    t = t + np.where(is_sun, rng.normal(0, s.sun_sigma_ms * 1e-3, t.size), rng.normal(0, s.earth_sigma_ms * 1e-3, t.size))
-    amp = np.where(is_sun, amp + s.sun_gain * rng.normal(0, s.amplitude_sigma, t.size), np.nan)
+    edge_sigma_ms = np.where(ch == 1, s.terminator_sigma_ms, s.earth_sigma_ms)
+    t = t + np.where(is_sun, rng.normal(0, s.sun_sigma_ms * 1e-3, t.size), rng.normal(0, edge_sigma_ms * 1e-3))
+    amp = np.where(is_sun, amp * (1.0 + rng.normal(0, s.amplitude_sigma, t.size)), np.nan)   # relative error
     o = np.argsort(t, kind="stable")
     tape = Tape(epoch=epoch, metadata={"format": "spintrack-tape/1", "epoch": epoch, "spacecraft": "Explorer XI",
                                        "sensor": "sun-earth"},
@@ -91,7 +92,12 @@ def test_direct_start_converges_and_axis_error_matches_sigma(case):
     # residual units: time rows in ms near their sigmas, amplitudes in cosine near 0.03
     rk = sol.rms_by_kind
     assert abs(rk["sun time"]["rms"] / config.sensor.sun_sigma_ms - 1) < 0.2, rk
-    assert abs(rk["sun amplitude"]["rms"] / config.sensor.amplitude_sigma - 1) < 0.2, rk
+    # amplitudes: relative error, so the cosine residuals over their per-row sigmas are unit normal
+    from filters import batch
+
+    amp_rows = np.flatnonzero(sol.kind == batch.KIND_SUN_AMPLITUDE)
+    z = sol.residual[amp_rows] / np.asarray(res.observations.sigma)[amp_rows]
+    assert abs(np.sqrt(np.mean(z ** 2)) - 1) < 0.2, (rk, float(np.sqrt(np.mean(z ** 2))))
 
 
 def test_horizon_terminator_decision_matches_truth(case):
@@ -104,7 +110,7 @@ def test_horizon_terminator_decision_matches_truth(case):
     config, tape, ch, data, init, res = case
     true = ch[np.asarray(tape.kind) != "sun"]
     at_truth = seo.earth_channel_residuals({**seo.sensor_parameters(config), **TRUTH}, data)
-    decidable = np.abs(at_truth[:, 0] - at_truth[:, 1]) > 3.0 * config.sensor.earth_sigma_ms * 1e-3
+    decidable = np.abs(at_truth[:, 0] - at_truth[:, 1]) > 3.0 * config.sensor.terminator_sigma_ms * 1e-3
     agree = float(np.mean(res.channels[decidable] == true[decidable]))
     assert (true == 1).sum() > 10, "the case should contain terminator edges"
     assert agree > 0.99, f"{agree:.4f} of {decidable.sum()} decidable edges as the truth ({res.n_terminator} " \
@@ -173,7 +179,9 @@ def test_cli_solve_writes_solution(case, tmp_path):
     assert set(batch.model_parameters(ExplorerSpin)) <= set(doc["parameters"]), sorted(doc["parameters"])
     assert set(doc["sigma"]) == set(FREE) and all(v > 0 for v in doc["sigma"].values())
     names = {d["source"]: d["n"] for d in doc["identified"]}
-    assert names["Sun"] == data.t_sun.size and names["Earth horizon"] + names["Earth terminator"] == data.t_earth.size
+    left_out = doc["earth_edges"]["grazing"] + doc["earth_edges"]["ambiguous"]
+    assert names["Sun"] == data.t_sun.size
+    assert names["Earth horizon"] + names["Earth terminator"] + left_out == data.t_earth.size, (names, left_out)
     p = doc["parameters"]
     err = float(angular_separation_deg(ra_dec_to_axis(p["ra_deg"], p["dec_deg"]), ExplorerSpin.spin_axis(TRUTH)))
     sig = float(np.hypot(doc["sigma"]["xi1_deg"] * np.cos(np.radians(TRUTH["xi2_deg"])), doc["sigma"]["xi2_deg"]))
