@@ -1,39 +1,47 @@
-"""Compiled whole-tape engine for the sequential EKF and UKF (issue 5, speed).
+"""Batched whole-tape engine for the sequential EKF and UKF (issue 5, speed).
 
-The same filter as :class:`filters.sequential.Filter` (state, process noise, gate, clutter test,
-look-ahead association, Joseph update, filterpy's sigma points), run over a whole tape with the
-per-pulse recursion compiled by ``jax.lax.scan`` instead of a Python loop:
+The same filter as :class:`filters.sequential.Filter` -- state, random-walk process noise, chi-square
+gate, association window, score with the detection prior and the pulse-width likelihood, clutter
+likelihood-ratio test, rarely-detected-source posterior test, look-ahead (the best pulse of a gate wins),
+Joseph update, filterpy's Merwe sigma points -- run over a whole tape one data set at a time instead of
+one pulse at a time:
 
-1. **Acquisition** as the :class:`~filters.sequential.Tracker` does it (identification + batch solve
-   of the first data set, or ``initial=``; the tracker's ``_start`` builds the filter, the tracked
-   sources and their detection prior).
-2. **Sky**: the apparent directions of the tracked sources only, at the data sets' nominal mid times
-   (:class:`~filters.sequential.Sky`'s definition), computed at nodes at most :data:`NODE_S` apart and
-   interpolated linearly: the orbital aberration (3.07 km/s, 2.1 arcsec) turns once a day, so the
-   interpolation error is below ``2.1 arcsec (2 pi 600 s / 86400 s)^2 / 8 = 5e-4 arcsec``.
-3. **Per data set** (a contiguous run of one set's rows): the candidate transits of every tracked
-   (source, slit) over the set from the current estimate -- the closed-form crossing azimuths
-   (:meth:`SlitScanner.crossing_azimuths_deg`, exact for the fixed axis) and the inverted cubic azimuth,
-   in numpy -- and, per pulse, the :data:`K_CANDIDATES` nearest of them (``searchsorted``); nothing
-   within 50 ms: noise.
-4. **The recursion** (one compiled ``lax.scan`` step per pulse, chunks of :data:`CHUNK` pulses): for
-   each candidate the batch residual ``r = g / (dg/dt)`` at the pulse time and its gradient (jax
-   autodiff of :func:`filters.sequential.transit_residual`: the EKF is linearised at its current
-   estimate, no GENTIME table to re-linearise), ``S = H P H^T + R``, the association window
-   ``max(window_min, 6 sqrt(S))``, the chi-square gate, the score ``-NIS/2 - log(S)/2 + log P_D``,
-   used transits excluded, the clutter likelihood-ratio test against the running clutter count,
-   the look-ahead hold (the best pulse of a gate wins; a pulse past the gate or for another transit
-   commits it), then the EKF Joseph update or the UKF update (filterpy's Merwe weights, computed once;
-   sigma points through the full residual; NIS re-checked). Noise never updates the state. At the
-   end of each set the held association is committed (a sentinel step).
-5. **Divergence** as the tracker's tests, on the set's outputs in numpy (windowed NIS every 10
-   updates, starvation, association rate); the set is cut at the first failing pulse, the segment
-   closed and the tracker's acquisition restarts on the rest of the set.
+1. **Acquisition** as the :class:`~filters.sequential.Tracker` does it (identification + batch solve of
+   the first data set, or ``initial=``; the tracker's ``_start`` builds the filter, the tracked sources
+   and their detection prior); divergence re-acquires on the rest of the set, as the tracker.
+2. **Sky**: the apparent directions of the tracked sources only, at the sets' nominal mid times
+   (:class:`~filters.sequential.Sky`'s definition), at nodes at most :data:`NODE_S` apart, interpolated
+   linearly: the orbital aberration (3.07 km/s, 2.1 arcsec) turns once a day, so the interpolation error
+   is below ``2.1 arcsec (2 pi 600 s / 86400 s)^2 / 8 = 5e-4 arcsec``.
+3. **Candidates** per set from the estimate at its start: the closed-form crossing azimuths of the fixed
+   axis (:func:`crossing_azimuths_deg`, numpy) and the inverted cubic azimuth; per pulse the
+   :data:`K_CANDIDATES` nearest transits (``searchsorted``), kept if they can enter the pulse's window.
+   Each candidate's batch residual ``r = g / (dg/dt)`` and its gradient come from one jitted, vectorised
+   jax call (reverse-mode autodiff of :func:`filters.sequential.transit_residual`), linearised at the
+   pulse's own prior (re-linearised when the prior moves past the per-pulse filter's tolerances).
+4. **Fixed point** (:class:`SetPass`): a pulse's association depends only on the pulses before it, through
+   its prior. Given the associations of the last iteration, every pulse's prior follows (the Kalman
+   recursion over the associated pulses: one jitted ``jax.lax.scan``, Joseph form, :func:`kalman_over`;
+   for the UKF the measurement rows are its statistical linearisation, ``H = Pxz^T P^-1``, ``R_eff = S -
+   H P H^T``, from the sigma points of each prior through the full residual -- the UKF's gain, update and
+   ``S``), and from the priors every pulse's association is decided again, vectorised over the set
+   (:meth:`SetPass.associate`: the held association compared under the prior without it, used transits,
+   clutter counts and width models accumulated over the pulses before). Repeated until nothing changes
+   (2-4 iterations after acquisition); if it does not settle within :data:`MAX_ITERATIONS` (a diffuse
+   prior: every update moves the state), the prefix whose decisions stopped changing is exact and kept,
+   and the set restarts after it. The result is the per-pulse filter's associations and estimates
+   (tests/test_scan_filter.py: identical associations, estimates within 0.003 sigma on seeded passes).
+5. **Divergence** as the tracker's tests, on the set's outputs in numpy (windowed NIS every 10 updates,
+   starvation, association rate); the set is cut at the first failing pulse, the segment closed and the
+   tracker's acquisition restarts on the rest of the set.
 
-The history (priors and posteriors per update), ``Update`` records, NIS and the final state land in
-an ordinary :class:`~filters.sequential.Filter`, so :func:`filters.sequential.result_of` (RTS smoother,
-consistency block) works unchanged. Settings the compiled step does not implement
-(``lookahead=False``, spin-acceleration process noise) fall back to the per-pulse engine.
+The history (priors and posteriors per update), ``Update`` records (NIS and its acceptance region), width
+models, clutter count and the final state land in an ordinary :class:`~filters.sequential.Filter`, so
+:func:`filters.sequential.result_of` (RTS smoother, consistency block) works unchanged. Settings the engine
+does not implement (``lookahead=False``, spin-acceleration process noise) fall back to the per-pulse engine.
+Why not one ``lax.scan`` step per pulse: on XLA:CPU a bare 7-state Joseph step costs ~3 us and the full
+association step ~20 us (per-operation dispatch inside the loop), slower than the per-pulse numpy path;
+batching the association over a set leaves the scan only the plain recursion.
 """
 from __future__ import annotations
 
@@ -292,14 +300,12 @@ class SetPass:
     pulse of a transit's gate) is decided with the prior of the per-pulse recursion at its time, and each
     prior follows from the associations before it.
 
-    Given the associations, the recursion in information form is a cumulative sum: ``Lambda_k =
-    Lambda_0 + sum H_j^T H_j / R_j``, ``eta_k = sum H_j^T z_j / R_j`` (``z_j``, ``H_j``: the batch residual
-    linearised at the pulse's prior, the EKF; or the UKF's statistical linearisation, ``H = Pxz^T P^-1``,
-    ``R_eff = S - H P H^T`` from filterpy's sigma points through the full residual: the same gain,
-    update and ``S`` as the UKF). The random-walk process noise ``Q dt`` between updates enters to first
-    order, ``Lambda^- = Lambda - Lambda Q dt Lambda`` (relative error ``(Q dt / P)^2``, below 1e-9 per
-    update here) with the ``Lambda`` of a first pass without it (error of the order of the square of
-    the set's total ``Q / P``, a few 1e-4 of the variance over a set at the default axis noise)."""
+    Given the associations, the priors and posteriors follow from the Kalman recursion over the
+    associated pulses (:func:`kalman_over`, Joseph form, the random-walk ``Q dt`` between updates) with the
+    measurement rows of the EKF (the batch residual linearised at each pulse's prior) or of the UKF
+    (its statistical linearisation from filterpy's sigma points through the full residual: the same gain,
+    update and ``S``); given the priors, every association follows (:meth:`associate`).
+    """
 
     def __init__(self, f, x0, P0, t_last, t, cand, qfix, t_ref, free_cols, lin_fn, wstat=None, wnoise=None):
         self.f = f
@@ -500,7 +506,7 @@ class SetPass:
         return win
 
     def filter(self, win, kb, ukf_priors=None):
-        """Posteriors after each associated pulse (information form); per-pulse priors; UKF NIS."""
+        """Priors and posteriors at each associated pulse (:func:`kalman_over`); innovations, ``S``; UKF NIS."""
         f = self.f
         n = self.n
         idx = np.flatnonzero(win)
@@ -915,13 +921,6 @@ class _Run:
         if not first:
             return None, None
         return min(first)
-
-
-def sq_bucket(n: int, minimum: int = 512) -> int:
-    size = minimum
-    while size < n:
-        size *= 2
-    return size
 
 
 def _merge_widths(stats: np.ndarray, groups: np.ndarray, log_widths: np.ndarray) -> None:
