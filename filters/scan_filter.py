@@ -355,6 +355,7 @@ class SetPass:
                 wd = cand["width"]
                 self.lw = np.where(wd > 0, np.log(np.where(wd > 0, wd, 1.0)), np.nan)
         self.win_group = np.zeros(0, dtype=np.int64)
+        self._wcache = None
 
     def _linearise_pairs(self, rows, ks):
         """Residual and gradient of candidates ``(rows, ks)`` at the rows' linearisation points."""
@@ -379,9 +380,9 @@ class SetPass:
         f, c = self.f, self.c
         s = f.settings
         ar = np.arange(self.N)
-        y = self.r + np.einsum("nkj,nj->nk", self.J, xp - self.lin_x)
-        PH = np.einsum("nkj,nji->nki", self.J, Pp)
-        S = np.einsum("nki,nki->nk", PH, self.J) + f.R
+        y = self.r + (self.J @ (xp - self.lin_x)[:, :, None])[:, :, 0]
+        PH = self.J @ Pp
+        S = np.sum(PH * self.J, axis=2) + f.R
         w = np.maximum(s.window_min_s, 6.0 * np.sqrt(S[ar, c["k0"]]))
         nis = y * y / S
         ok = (c["valid"] & (np.abs(y) <= w[:, None]) & (nis <= f.gate)
@@ -414,28 +415,31 @@ class SetPass:
         if self.lw is None:
             return np.zeros((self.N, self.K))
         g = self.c["group"]                                    # (N, K) source * 3 + slit - 1
-        ws = self.wstat.reshape(-1, 3)
-        n0, m0, M0 = ws[:, 0], ws[:, 1], ws[:, 2]
-        base = np.stack([n0, n0 * m0, M0 + n0 * m0 * m0], axis=1)           # (G, 3): n, sum, sum of squares
-        # source models: per group, cumulative sums over the winners in pulse order
-        lw_w = self.lw[W]
-        okw = np.isfinite(lw_w)
-        gw = self.win_group[okw]
-        iw = W[okw]
         big = self.N + 2
-        keys = gw * big + iw
-        order = np.argsort(keys, kind="stable")
-        keys = keys[order]
-        vals = np.stack([np.ones(order.size), lw_w[okw][order], lw_w[okw][order] ** 2], axis=1)
-        cum = np.concatenate([np.zeros((1, 3)), np.cumsum(vals, axis=0)])
+        ck = (W.tobytes(), self.win_group.tobytes(), first_clutter.tobytes())
+        if self._wcache is None or self._wcache[0] != ck:
+            ws = self.wstat.reshape(-1, 3)
+            n0, m0, M0 = ws[:, 0], ws[:, 1], ws[:, 2]
+            base = np.stack([n0, n0 * m0, M0 + n0 * m0 * m0], axis=1)       # (G, 3): n, sum, sum of squares
+            # source models: per group, cumulative sums over the winners in pulse order
+            lw_w = self.lw[W]
+            okw = np.isfinite(lw_w)
+            keys = self.win_group[okw] * big + W[okw]
+            order = np.argsort(keys, kind="stable")
+            keys = keys[order]
+            vals = np.stack([np.ones(order.size), lw_w[okw][order], lw_w[okw][order] ** 2], axis=1)
+            cum = np.concatenate([np.zeros((1, 3)), np.cumsum(vals, axis=0)])
+            lo = np.searchsorted(keys, g * big, side="left")
+            fin = np.isfinite(self.lw)
+            lwc = np.where(first_clutter & fin, self.lw, 0.0)
+            cnt = (first_clutter & fin).astype(float)
+            cc = np.concatenate([np.zeros((1, 3)), np.cumsum(np.stack([cnt, lwc, lwc * lwc], axis=1), axis=0)])
+            self._wcache = (ck, base[g] - cum[lo], keys, cum, cc)
+        _, base_lo, keys, cum, cc = self._wcache
         q = g * big + limit[:, None]
         hi = np.searchsorted(keys, q, side="left")
-        lo = np.searchsorted(keys, g * big, side="left")
-        st = base[g] + cum[hi] - cum[lo]                       # (N, K, 3)
+        st = base_lo + cum[hi]                                 # (N, K, 3)
         # clutter model: cumulative over the pulses before
-        lwc = np.where(first_clutter & np.isfinite(self.lw), self.lw, 0.0)
-        cnt = (first_clutter & np.isfinite(self.lw)).astype(float)
-        cc = np.concatenate([np.zeros((1, 3)), np.cumsum(np.stack([cnt, lwc, lwc * lwc], axis=1), axis=0)])
         b0 = self.wnoise
         bst = np.array([b0[0], b0[0] * b0[1], b0[2] + b0[0] * b0[1] ** 2]) + cc[np.minimum(limit, self.N)]
         nmin = sq.Filter.WIDTH_MIN_N
