@@ -1,6 +1,7 @@
 """Benchmarks (``make bench``): not tests. Measures and writes docs/performance.md.
 
-Each benchmark warms up first (jax compiles, the bright-star cache is
+``SPINTRACK_BENCH_ONLY=bench_probe,bench_sun_earth`` runs only those (and
+prints the rows without touching the document). Each benchmark warms up first (jax compiles, the bright-star cache is
 built), then times the best of several repeats. The results replace the
 block between the ``bench`` markers in docs/performance.md, with the machine
 and the date.
@@ -117,14 +118,37 @@ def bench_tape():
             ("Read a 200,000-row tape (validated)", f"{rbest:.2f} s", "", "-")]
 
 
+# every benchmark, in order: (module under tests/benchmarks, function)
+BENCHMARKS = (
+    ("bench_identify", "bench_identify"),
+    ("bench_batch", "bench_batch"),
+    ("bench_sequential", "bench_sequential"),
+    ("bench_navigation", "bench_navigation"),
+    ("bench_probe", "bench_probe"),
+    ("bench_moon_position", "bench_moon_position"),
+    ("bench_orbit_filter", "bench_orbit_filter"),
+    ("bench_sun_earth", "bench_sun_earth"),
+    ("bench_sun_earth_filter", "bench_sun_earth_filter"),
+)
+
+
+def _selected():
+    """All benchmarks, or those named in ``SPINTRACK_BENCH_ONLY`` (comma-separated function names)."""
+    import importlib
+
+    only = {x.strip() for x in os.environ.get("SPINTRACK_BENCH_ONLY", "").split(",") if x.strip()}
+    out = [f for f in (bench_catalog, bench_simulation, bench_transits, bench_tape)]
+    for module, name in BENCHMARKS:
+        try:
+            out.append(getattr(importlib.import_module(f"tests.benchmarks.{module}"), name))
+        except ModuleNotFoundError:
+            continue
+    return [f for f in out if not only or f.__name__ in only]
+
+
 def main():
     rows = []
-    from tests.benchmarks.bench_batch import bench_batch
-    from tests.benchmarks.bench_identify import bench_identify
-    from tests.benchmarks.bench_navigation import bench_navigation
-    from tests.benchmarks.bench_sequential import bench_sequential
-
-    for bench in (bench_catalog, bench_simulation, bench_transits, bench_tape, bench_identify, bench_batch, bench_navigation, bench_sequential):
+    for bench in _selected():
         print(f"running {bench.__name__} ...", flush=True)
         rows.extend(bench())
     machine = f"{platform.machine()}, {os.cpu_count()} cores, Python {platform.python_version()}"
@@ -135,6 +159,9 @@ def main():
     lines += ["", END]
     block = "\n".join(lines)
     print(block)
+    if os.environ.get("SPINTRACK_BENCH_ONLY"):
+        print("SPINTRACK_BENCH_ONLY set: a partial run, docs/performance.md left as it is")
+        return
     text = DOC.read_text() if DOC.exists() else "# Measured performance\n\n"
     if START in text and END in text:
         head, rest = text.split(START, 1)
