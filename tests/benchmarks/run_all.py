@@ -123,6 +123,7 @@ BENCHMARKS = (
     ("bench_identify", "bench_identify"),
     ("bench_batch", "bench_batch"),
     ("bench_sequential", "bench_sequential"),
+    ("bench_consistency", "bench_consistency"),
     ("bench_navigation", "bench_navigation"),
     ("bench_probe", "bench_probe"),
     ("bench_moon_position", "bench_moon_position"),
