@@ -55,6 +55,8 @@ from filters import sequential as sq
 K_CANDIDATES = 4          # nearest predicted transits examined per pulse
 MAX_ITERATIONS = 8        # fixed-point iterations per data set (associations and linearisation)
 NODE_S = 600.0            # sky directions: interpolation nodes at most this far apart
+ONE_PASS_ROUNDS = 4       # association rounds under the actual priors before the exact fixed point takes over
+ONE_PASS_SETTLED = 0.002  # a set is settled when at most this fraction of its decisions still change
 NEAR_S = 0.05             # nothing predicted within this of a pulse: noise (as the per-pulse filter)
 
 
@@ -183,32 +185,79 @@ def predict_candidates(sensor, params: dict, chain: np.ndarray, directions: np.n
 _KERNELS: dict = {}
 
 
-def _lin_kernel(n: int, free_cols: tuple):
-    """jit of ``(qfix, x, tau (M,), dirs (M, 3), slit (M,)) -> (r (M,), dr/dx (M, n))``: the batch residual
-    and its gradient over the free parameters (reverse-mode jax autodiff of :func:`sq.transit_residual`)."""
-    key = ("lin", n, free_cols)
-    if key not in _KERNELS:
-        from models.jaxconfig import jax, jnp
+def residual_gradient(q, tau_s, direction, slit_index):
+    """:func:`filters.sequential.transit_residual` and its gradient over the nine parameters of
+    :data:`filters.sequential.PARAM_ORDER`, in closed form (numpy, broadcasting over rows): ``(r (M,),
+    dr/dq (M, 9))`` with ``q`` a sequence of nine arrays (M,) or scalars. The chain rule through
+    ``g = n . (R(s) u)`` and ``dg/dt = (n1 a2 - n2 a1) sdot pi/180`` (``u = H(xi1, xi2) S``, ``a = R(s) u``
+    the first two components, ``n`` the slit normal); tests/test_scan_filter.py checks it against jax's
+    autodiff of the same function."""
+    d = math.pi / 180.0
+    M = np.broadcast(np.asarray(tau_s), np.asarray(direction)[..., 0]).shape
+    x1, x2 = np.asarray(q[0]) * d, np.asarray(q[1]) * d
+    c1, s1, c2, s2 = np.cos(x1), np.sin(x1), np.cos(x2), np.sin(x2)
+    S1, S2, S3 = direction[..., 0], direction[..., 1], direction[..., 2]
+    u1 = c2 * S1 + s1 * s2 * S2 - c1 * s2 * S3
+    u2 = c1 * S2 + s1 * S3
+    u3 = s2 * S1 - s1 * c2 * S2 + c1 * c2 * S3
+    # du/dxi1, du/dxi2 (per radian)
+    u1_1, u2_1, u3_1 = c1 * s2 * S2 + s1 * s2 * S3, -s1 * S2 + c1 * S3, -c1 * c2 * S2 - s1 * c2 * S3
+    u1_2, u3_2 = -s2 * S1 + s1 * c2 * S2 - c1 * c2 * S3, u1 * 0.0 + (c2 * S1 + s1 * s2 * S2 - c1 * s2 * S3)
+    t = tau_s
+    t2, t3 = t * t / 2.0, t * t * t / 6.0
+    s = q[2] + q[3] * t + q[4] * t2 + q[5] * t3
+    rate = q[3] + q[4] * t + q[5] * t2
+    k6 = 1.0 - slit_index
+    rho = (q[8] + k6 * q[6]) * d
+    sg = q[7] * d
+    sr, cr, ssg, csg = np.sin(rho), np.cos(rho), np.sin(sg), np.cos(sg)
+    n1, n2, n3 = -sr * csg, cr, sr * ssg
+    cs, sn = np.cos(s * d), np.sin(s * d)
+    a1, a2 = cs * u1 + sn * u2, -sn * u1 + cs * u2
+    g = n1 * a1 + n2 * a2 + n3 * u3
+    D = n1 * a2 - n2 * a1
+    dg = D * rate * d
+    # partials of g and D
+    gu1, gu2, gu3 = n1 * cs - n2 * sn, n1 * sn + n2 * cs, n3
+    Du1, Du2 = -n1 * sn - n2 * cs, n1 * cs - n2 * sn
+    g_x1 = (gu1 * u1_1 + gu2 * u2_1 + gu3 * u3_1) * d
+    D_x1 = (Du1 * u1_1 + Du2 * u2_1) * d
+    g_x2 = (gu1 * u1_2 + gu3 * u3_2) * d
+    D_x2 = Du1 * u1_2 * d
+    g_s, D_s = D * d, -(n1 * a1 + n2 * a2) * d                  # per degree of azimuth
+    n1_r, n2_r, n3_r = -cr * csg, -sr, cr * ssg                 # per radian of rho
+    g_rho, D_rho = (n1_r * a1 + n2_r * a2 + n3_r * u3) * d, (n1_r * a2 - n2_r * a1) * d
+    g_sg, D_sg = (sr * ssg * a1 + sr * csg * u3) * d, sr * ssg * a2 * d
+    inv = 1.0 / dg
+    r = g * inv
+    shape = np.broadcast(r, t).shape
+    out = np.empty(shape + (9,))
 
-        cols = jnp.array(free_cols)
+    def put(i, g_q, D_q, rate_q=0.0):
+        # r = g / (D rate d): dr = g_q / dg - r (D_q / D + rate_q / rate)
+        out[..., i] = g_q * inv - r * (D_q / D + rate_q / rate)
 
-        def residual(x, qfix, tau, d, slit):
-            return sq.transit_residual(jnp, qfix.at[cols].set(x), tau, d, slit)
-
-        _KERNELS[key] = jax.jit(jax.vmap(jax.value_and_grad(residual), in_axes=(0, None, 0, 0, 0)))
-    return _KERNELS[key]
+    put(0, g_x1, D_x1)
+    put(1, g_x2, D_x2)
+    one = np.ones(shape)
+    put(2, g_s * one, D_s)
+    put(3, g_s * t, D_s * t, 1.0)
+    put(4, g_s * t2, D_s * t2, t)
+    put(5, g_s * t3, D_s * t3, t2)
+    put(6, g_rho * k6, D_rho * k6)
+    put(7, g_sg, D_sg)
+    put(8, g_rho, D_rho)
+    return r, out
 
 
 def linearise(n, free_cols, qfix, x, tau, dirs, slit):
-    """Residuals and gradients at ``x`` (one state per row) for rows (padded to a power-of-two bucket:
-    few compilations)."""
-    from models.sensors.base import bucket_size, pad_rows
-
-    m = tau.shape[0]
-    size = bucket_size(max(m, 1), 1024)
-    r, J = _lin_kernel(n, free_cols)(pad_rows(x, size), qfix, pad_rows(tau, size), pad_rows(dirs, size),
-                                     pad_rows(slit, size))
-    return np.array(r[:m]), np.array(J[:m])
+    """Residuals and gradients over the free parameters at ``x`` (one state per row, ``(M, n)``):
+    :func:`residual_gradient` with the fixed parameters ``qfix`` (nine, :data:`sq.PARAM_ORDER`)."""
+    q = [qfix[i] for i in range(9)]
+    for j, col in enumerate(free_cols):
+        q[col] = x[:, j]
+    r, G = residual_gradient(q, tau, dirs, slit)
+    return r, G[:, list(free_cols)]
 
 
 def _kf_kernel(n: int):
@@ -706,7 +755,7 @@ class _Run:
             rng = slice(s0, N)
             sub = {k: v[rng] for k, v in cand.items()}
             sp = SetPass(f, x, P, t_last, tp_all[rng], sub, qfix, t_ref, free_cols, linearise, wstat, wnoise)
-            res, win, kb, first_clutter, settled, p_stable = self._fixed_point(sp, ncl, ukf, n_c, group[rng], L)
+            res, win, kb, first_clutter, settled, p_stable = self._one_pass(sp, ncl, ukf, n_c, group[rng], L)
             n_sub = N - s0
             if settled:
                 end = n_sub
@@ -758,6 +807,85 @@ class _Run:
             tr._diverge(float(tp_all[min(cut, N - 1)]), reason)
             return int(idx[min(cut, N - 1)])
         return None
+
+    def _one_pass(self, sp: "SetPass", ncl0: float, ukf: bool, n_c: int, group: np.ndarray, L):
+        """Associations of a whole set from few passes, then a check (module docstring, step 4). First every
+        pulse is associated under the prediction from the set's first state (its covariance propagated by
+        ``Q dt``; after acquisition the state moves by much less than the gate within a set); the Kalman
+        recursion over those associations gives each pulse's actual prior, under which every association is
+        decided again (:meth:`SetPass.decide`: window, gate, score, clutter and rare-source tests; one pulse
+        per transit, the best score); changed decisions are adopted and the recursion re-run, until at most
+        :data:`ONE_PASS_SETTLED` of the pulses still change. Then an update whose decision does not hold
+        under its final prior is dropped and the recursion re-run without it (until none fails), so no pulse
+        that fails the gate, the window or the clutter test under its actual prior updates the state. When
+        the decisions keep changing after :data:`ONE_PASS_ROUNDS` rounds (a diffuse prior: acquisition) the
+        set falls back to the exact fixed point (:meth:`_fixed_point`). Same returns as
+        :meth:`_fixed_point`."""
+        f = sp.f
+        N = sp.N
+        ar = np.arange(N)
+        rate0 = f.clutter_rate_hz(float(sp.t[0])) if f._t_first is not None else 30.0
+        ncl_before = ncl0 + rate0 * (sp.t - sp.t[0])
+        empty = np.zeros(0, dtype=np.int64)
+        wl = sp.width_ratio(ar, empty, np.zeros(N, dtype=bool))
+        no_use = np.full(max(n_c, 1), N + 1, dtype=np.int64)
+        P_first = sp.P0[None] + sp.qdiag[None, :, None] * np.eye(sp.n)[None] * np.abs(sp.t - sp.t_last)[:, None, None]
+        valid, kb, cb, sb, _, _, lim = sp.decide(np.broadcast_to(sp.x0, (N, sp.n)), P_first, ncl_before, no_use,
+                                                 ar, wl)
+        first_clutter = ~valid
+        win = sp.winners(valid, cb, sb)
+        drop = np.zeros(N, dtype=bool)
+        ukf_priors = None
+        settled = False
+        for it in range(ONE_PASS_ROUNDS + 8):
+            w = win & ~drop
+            res = sp.filter(w, kb, ukf_priors)
+            if ukf_priors is not None and not np.all(res["ok"]):
+                drop[res["idx"][~res["ok"]]] = True            # UKF NIS past the gate: no update
+                w = win & ~drop
+                res = sp.filter(w, kb, ukf_priors)
+            xp, Pp = sp.priors(res)
+            move = np.abs(xp - sp.lin_x) > L.tol[None, :]
+            stale = np.flatnonzero(np.any(move, axis=1) & sp.c["valid"].any(axis=1))
+            if stale.size:
+                sp.lin_x[stale] = xp[stale]
+                sp.relinearise(stale)
+            if ukf:
+                ukf_priors = (xp, Pp)
+            ncl_before = ncl0 + np.concatenate([[0], np.cumsum(~w)[:-1]])
+            W = res["idx"]
+            sp.win_group = group[W, kb[W]]
+            wl = sp.width_ratio(ar, W, first_clutter)
+            v2, kb2, cb2, sb2, _, _, lim2 = sp.decide(xp, Pp, ncl_before, no_use, ar, wl)
+            if not settled:
+                first_clutter = ~v2
+                win2 = sp.winners(v2, cb2, sb2)
+                changed = int(np.sum(np.where(win2, cb2, -1) != np.where(w, cb, -1)))
+                first = it == 0
+                win, kb, cb, lim = win2, kb2, cb2, lim2
+                drop[:] = False
+                if first and ukf:
+                    continue                              # the UKF's rows need each pulse's prior first
+                if changed <= ONE_PASS_SETTLED * N and not stale.size:
+                    settled = True
+                    if changed == 0:
+                        break
+                elif it + 1 >= ONE_PASS_ROUNDS:
+                    self.fallbacks = getattr(self, "fallbacks", 0) + 1
+                    return self._fixed_point(sp, ncl0, ukf, n_c, group, L)
+                continue
+            # settled: drop the updates whose decision fails under their final prior
+            fail = w & ~(v2 & (kb2 == kb))
+            lim = np.where(w, lim2, lim)
+            if not fail.any() and not stale.size:
+                break
+            drop |= fail
+        W = res["idx"]
+        res["cid"] = cb[W]
+        res["group"] = group[W, kb[W]]
+        res["nis_limit"] = lim[W]
+        self.dropped = getattr(self, "dropped", 0) + int(np.sum(win & ~w))
+        return res, w, kb, first_clutter | (win & ~w), True, N
 
     @staticmethod
     def _fixed_point(sp: "SetPass", ncl0: float, ukf: bool, n_c: int, group: np.ndarray, L):
