@@ -614,7 +614,8 @@ class SetPass:
         Wm, Wc = f.points.Wm, f.points.Wc
         P = Pp[idx]
         x = xp[idx]
-        U = np.swapaxes(cholesky_lower(f._lambda_n * P), 1, 2)     # rows: sigma offsets
+        Lo = cholesky_lower(f._lambda_n * P)
+        U = np.swapaxes(Lo, 1, 2)                                  # rows: sigma offsets
         sig = np.concatenate([x[:, None, :], x[:, None, :] + U, x[:, None, :] - U], axis=1)   # (A, 2n+1, n)
         q = [None] * 9
         for i in range(9):
@@ -627,14 +628,73 @@ class SetPass:
         zp = zs @ Wm
         dz = zs - zp[:, None]
         S = (dz * dz) @ Wc + f.R
-        Pxz = np.einsum("s,as,asi->ai", Wc, dz, sig - x[:, None, :])
-        # statistical linearisation: z = -zp' with H = Pxz^T P^-1 (predicted transit offset -r = -H dx ...)
-        Hm = -np.einsum("aij,aj->ai", inv_spd(P), Pxz)                   # d residual / dx (sign of the EKF's J)
-        Reff = S - np.einsum("ai,aij,aj->a", Hm, P, Hm)
+        # statistical linearisation H = Pxz^T P^-1, R_eff = S - H P H^T. The sigma offsets are the columns of
+        # Lo (Lo Lo^T = lambda_n P) and Wc[1 + j] = Wc[1 + n + j], so Pxz = Lo v with v_j = Wc (dz_j+ - dz_j-),
+        # P^-1 Pxz = lambda_n Lo^-T v (one back-substitution) and H P H^T = lambda_n |v|^2
+        v = Wc[1:n + 1] * (dz[:, 1:n + 1] - dz[:, n + 1:])
+        h = np.zeros_like(v)
+        for i in range(n - 1, -1, -1):
+            h[:, i] = (v[:, i] - np.sum(Lo[:, i + 1:, i] * h[:, i + 1:], axis=1)) / Lo[:, i, i]
+        Hm = -f._lambda_n * h                                            # d residual / dx (sign of the EKF's J)
+        Reff = S - f._lambda_n * np.sum(v * v, axis=1)
         y = -zp
         # innovation y = z - H dx_prior  ->  z = y + H (x_prior - x0) in the EKF's convention r + H dx = noise
         z = -y + np.einsum("an,an->a", Hm, x - self.x0)
         return Hm, z, np.maximum(Reff, 1e-6 * f.R), y, S
+
+
+# ------------------------------------------------------------------ update records
+class LazyUpdates(list):
+    """The filter's :class:`sq.Update` records, created in bulk from the engine's per-set arrays the first time
+    they are read (``len`` does not need them): an ordinary list afterwards."""
+
+    _pending = ()
+    _n_pending = 0
+
+    def __init__(self, items=()):
+        super().__init__(items)
+        self._pending = []
+        self._n_pending = 0
+
+    def add(self, names, set_id, k_base, t, row, source, slit, innovation, S, nis, nis_limit):
+        if not isinstance(self._pending, list):
+            self._pending = []
+        self._pending.append((names, set_id, k_base, t, row, source, slit, innovation, S, nis, nis_limit))
+        self._n_pending += t.size
+
+    def _fill(self):
+        if not self._pending:
+            return
+        pending, self._pending, self._n_pending = self._pending, [], 0
+        Update = sq.Update
+        for names, set_id, k_base, t, row, source, slit, y, S, nis, lim in pending:
+            nm = [names[i] for i in source.tolist()]
+            list.extend(self, [Update(t=a, row=r, set_id=set_id, source=n_, slit=l_, innovation_s=y_, S_s2=S_, nis=v,
+                                      k=k_base + j, nis_limit=lm)
+                               for j, (a, r, n_, l_, y_, S_, v, lm) in
+                               enumerate(zip(t.tolist(), row.tolist(), nm, slit.tolist(), y.tolist(), S.tolist(),
+                                             nis.tolist(), lim.tolist()))])
+
+    def __len__(self):
+        return list.__len__(self) + self._n_pending
+
+    def __bool__(self):
+        return len(self) > 0
+
+
+def _lazy(name):
+    def method(self, *args, **kwargs):
+        self._fill()
+        return getattr(list, name)(self, *args, **kwargs)
+    method.__name__ = name
+    return method
+
+
+for _name in ("__getitem__", "__iter__", "__reversed__", "__contains__", "__eq__", "__ne__", "__repr__", "__add__",
+              "__mul__", "__iadd__", "__setitem__", "__delitem__", "append", "extend", "insert", "pop", "remove",
+              "index", "count", "copy", "sort", "reverse", "clear", "__reduce_ex__"):
+    setattr(LazyUpdates, _name, _lazy(_name))
+LazyUpdates.__hash__ = None
 
 
 # ------------------------------------------------------------------ driver
@@ -962,22 +1022,16 @@ class _Run:
         for key in ("x_prior", "P_prior", "x_post", "P_post"):
             raw[key].extend(list(out[key]))
         raw["tail"].extend([f.tail] * m)
+        parts = f.__dict__.setdefault("_scan_parts", [])
+        parts.append({"t": ts, "t_ref": np.full(m, t_ref), "x_prior": out["x_prior"], "P_prior": out["P_prior"],
+                      "x_post": out["x_post"], "P_post": out["P_post"],
+                      "tail": np.broadcast_to(f.tail, (m, f.tail.size)), "nis": nis})
         names = f.names
-        Update = sq.Update
-        srcs = src[cids].tolist()
-        sls = slit[cids].tolist()
-        lims = out["nis_limit"].tolist()
-        if "nis_limit" in Update.__dataclass_fields__:
-            f.updates.extend(Update(t=t, row=r, set_id=set_id, source=names[s_], slit=l_, innovation_s=y, S_s2=S,
-                                    nis=v, k=k_base + j, nis_limit=lm)
-                             for j, (t, r, s_, l_, y, S, v, lm) in enumerate(zip(ts.tolist(), rows.tolist(), srcs, sls,
-                                                                                 ys.tolist(), Ss.tolist(), nis.tolist(),
-                                                                                 lims)))
-        else:
-            f.updates.extend(Update(t=t, row=r, set_id=set_id, source=names[s_], slit=l_, innovation_s=y, S_s2=S,
-                                    nis=v, k=k_base + j)
-                             for j, (t, r, s_, l_, y, S, v) in enumerate(zip(ts.tolist(), rows.tolist(), srcs, sls,
-                                                                             ys.tolist(), Ss.tolist(), nis.tolist())))
+        srcs = src[cids]
+        sls = slit[cids]
+        if not isinstance(f.updates, LazyUpdates):
+            f.updates = LazyUpdates(f.updates)
+        f.updates.add(names, set_id, k_base, ts, rows, srcs, sls, ys, Ss, nis, out["nis_limit"])
         f._used_t.extend(tpred[cids].tolist())
         f._used_code.extend((src[cids] * 4 + slit[cids]).tolist())
         f.xr = np.array(out["x_post"][-1])
@@ -998,7 +1052,7 @@ class _Run:
         n0 = len(f.updates)
         nis = out["y"] ** 2 / out["S"]
         if step_of.size:
-            allnis = np.concatenate([np.array([u.nis for u in f.updates[-W:]]), nis]) if n0 else nis
+            allnis = np.concatenate([_scan_column(f, "nis")[-W:], nis]) if n0 else nis
             off = min(n0, W)
             counts = n0 + np.arange(1, step_of.size + 1)
             cs = np.concatenate([[0.0], np.cumsum(allnis)])
@@ -1012,7 +1066,7 @@ class _Run:
                     break
         # starvation: steps without an update
         period = 360.0 / f.spin_rate_deg_s
-        last0 = f.updates[-1].t if f.updates else tr.segments[-1].start_t
+        last0 = float(_scan_column(f, "t")[-1]) if len(f.updates) else tr.segments[-1].start_t
         done = np.zeros(N, dtype=bool)
         done[step_of] = True
         upd_t = np.full(N, -np.inf)
@@ -1030,43 +1084,117 @@ class _Run:
         if f.detections_per_scan is not None:
             expected = f.detections_per_scan * f.spin_rate_deg_s / 360.0 * sq.RATE_WINDOW_S
             if expected >= 20:
-                all_t = np.concatenate([np.array([u.t for u in f.updates]) if f.updates else np.zeros(0),
-                                        out["t"]])
+                all_t = np.concatenate([_scan_column(f, "t"), out["t"]])
                 order_t = np.sort(all_t)
                 start_t = tr.segments[-1].start_t
-                for i in range(N):
-                    t = tp_all[i]
-                    if t - tr._last_pulse_t > 0.5:
-                        tr._rate_since = t
-                    tr._last_pulse_t = t
-                    if t - tr._rate_checked < 1.0:
-                        continue
-                    tr._rate_checked = t
-                    if t - start_t < 2 * sq.RATE_WINDOW_S or t - tr._rate_since < sq.RATE_WINDOW_S:
-                        continue
-                    n_upd = int(n0 + np.sum(step_of <= i))
-                    n = n_upd - int(np.searchsorted(order_t[:n_upd], t - sq.RATE_WINDOW_S))
-                    if n < 0.25 * expected:
-                        first.append((i, f"{n} associations over {sq.RATE_WINDOW_S:.0f} s where {expected:.0f} "
-                                         f"were expected"))
+                # the tracker's checks (once a second, after a gap of > 0.5 s the window restarts), vectorised
+                prev_t = np.concatenate([[tr._last_pulse_t], tp_all[:-1]])
+                since = np.maximum(np.maximum.accumulate(np.where(tp_all - prev_t > 0.5, tp_all, -np.inf)),
+                                   tr._rate_since)
+                checked = tr._rate_checked
+                fired = None
+                i = 0
+                while i < N:
+                    i = max(i, int(np.searchsorted(tp_all, checked + 1.0, side="left")) - 1)
+                    while i < N and tp_all[i] - checked < 1.0:
+                        i += 1
+                    if i >= N:
                         break
+                    t = float(tp_all[i])
+                    checked = t
+                    if not (t - start_t < 2 * sq.RATE_WINDOW_S or t - since[i] < sq.RATE_WINDOW_S):
+                        n_upd = int(n0 + np.searchsorted(step_of, i, side="right"))
+                        n = n_upd - int(np.searchsorted(order_t[:n_upd], t - sq.RATE_WINDOW_S))
+                        if n < 0.25 * expected:
+                            first.append((i, f"{n} associations over {sq.RATE_WINDOW_S:.0f} s where "
+                                             f"{expected:.0f} were expected"))
+                            fired = i
+                            break
+                    i += 1
+                end = N - 1 if fired is None else fired
+                tr._last_pulse_t, tr._rate_since, tr._rate_checked = float(tp_all[end]), float(since[end]), checked
         if not first:
             return None, None
         return min(first)
 
 
 def _merge_widths(stats: np.ndarray, groups: np.ndarray, log_widths: np.ndarray) -> None:
-    """Add log widths to Welford statistics ``(n, mean, M2)`` per group in place (Chan's merge)."""
+    """Add log widths to Welford statistics ``(n, mean, M2)`` per group in place (Chan's merge,
+    vectorised over the groups)."""
     ok = np.isfinite(log_widths)
     groups, x = groups[ok], log_widths[ok]
-    for g in np.unique(groups):
-        v = x[groups == g]
-        n_b, m_b = float(v.size), float(v.mean())
-        M_b = float(np.sum((v - m_b) ** 2))
-        n_a, m_a, M_a = stats[g]
-        n = n_a + n_b
-        d = m_b - m_a
-        stats[g] = (n, m_a + d * n_b / n, M_a + M_b + d * d * n_a * n_b / n)
+    if groups.size == 0:
+        return
+    G = stats.shape[0]
+    n_b = np.bincount(groups, minlength=G).astype(float)
+    s1 = np.bincount(groups, weights=x, minlength=G)
+    has = n_b > 0
+    m_b = np.where(has, s1 / np.where(has, n_b, 1.0), 0.0)
+    M_b = np.bincount(groups, weights=(x - m_b[groups]) ** 2, minlength=G)
+    n_a, m_a, M_a = stats[:, 0], stats[:, 1], stats[:, 2]
+    n = n_a + n_b
+    d = m_b - m_a
+    nn = np.where(has, n, 1.0)
+    new = np.stack([n, m_a + d * n_b / nn, M_a + M_b + d * d * n_a * n_b / nn], axis=1)
+    stats[has] = new[has]
+
+
+def _scan_column(f, key: str) -> np.ndarray:
+    """A column (``t`` or ``nis``) of the filter's updates, from the scan engine's arrays when they hold all
+    of them, else from the Update records."""
+    parts = f.__dict__.get("_scan_parts")
+    if parts and sum(p["t"].size for p in parts) == len(f.updates):
+        return np.concatenate([p[key] for p in parts])
+    return np.array([getattr(u, key) for u in f.updates], dtype=float)
+
+
+def _history(f) -> None:
+    """:attr:`sq.Filter.history` from the scan engine's arrays (the same conversion, without the per-update
+    lists): stored as the filter's cached history when the arrays hold every update."""
+    parts = f.__dict__.get("_scan_parts")
+    raw = f._raw
+    K = len(raw["t"])
+    if not parts:
+        return
+    n0 = K - sum(p["t"].size for p in parts)
+    if n0 < 1:
+        return
+    L = f.layout
+    col = {k: np.concatenate([np.asarray(raw[k][:n0], dtype=float).reshape((n0,) + np.shape(p0[k])[1:])]
+                             + [p[k] for p in parts]) for p0 in parts[:1]
+           for k in ("t", "t_ref", "x_prior", "P_prior", "x_post", "P_post", "tail")}
+    t = col["t"]
+    tau = t - col["t_ref"]
+    n = L.n
+    T = np.broadcast_to(np.eye(n), (K, n, n)).copy()
+    M = np.zeros((K, 4, 4))
+    t2 = tau * tau / 2.0
+    for m in range(4):
+        M[:, m, m] = 1.0
+    M[:, 0, 1] = M[:, 1, 2] = M[:, 2, 3] = tau
+    M[:, 0, 2] = M[:, 1, 3] = t2
+    M[:, 0, 3] = t2 * tau / 3.0
+    ic = L.i_chain
+    if L.nc:
+        T[:, ic[0]:ic[-1] + 1, ic[0]:ic[-1] + 1] = M[:, :L.nc, :L.nc]
+    out = {"t": t.tolist()}
+    tails = col["tail"].reshape(K, 4 - L.nc)
+    Tt = np.transpose(T, (0, 2, 1))
+    for key in ("prior", "post"):
+        x = col["x_" + key]
+        P = col["P_" + key]
+        xs = np.einsum("kij,kj->ki", T, x)
+        Ps = T @ P @ Tt
+        Ps = 0.5 * (Ps + np.transpose(Ps, (0, 2, 1)))
+        if key == "post":
+            chain = np.einsum("kij,kj->ki", M, np.concatenate([x[:, ic], tails], axis=1))
+            chain[:, 0] %= 360.0
+            out["chain"] = list(chain)
+        if L.i_s is not None:
+            xs[:, L.i_s] %= 360.0
+        out["x_" + key] = list(xs)
+        out["P_" + key] = list(Ps)
+    f._hist = out
 
 
 def scan_supported(settings: "sq.FilterSettings") -> bool:
@@ -1108,4 +1236,6 @@ def track_tape_scan(tape, config, free: Sequence[str], settings: "sq.FilterSetti
                 continue
         cut = run.track(pos, b)
         pos = b if cut is None else cut + 1
+    for seg in tr.segments:
+        _history(seg.filter)
     return sq.result_of(tr, smooth)
