@@ -89,6 +89,23 @@ def _case(precession_deg_day, seed=7):
     return out
 
 
+def multi_seed_nees(precession_deg_day, n_seeds=20, kind="ekf"):
+    """Final NEES over ``n_seeds`` independent seeded records (3 orbits each, truth drawn from the
+    filter's process model, initial state from its prior): the mean against the two-sided 95 %
+    bounds of a mean of chi2(6) (scipy.stats.chi2), the issue's NEES test."""
+    from filters.consistency import mean_bounds95
+    from tests import test_sun_earth_filter as T
+
+    final = []
+    for seed in range(n_seeds):
+        rows, truth, res = T.run(100 + seed, kind=kind, precession_deg_day=precession_deg_day)
+        e = res.final_x - truth(res.final_t)
+        e[4] = (e[4] + 180.0) % 360.0 - 180.0
+        final.append(float(e @ np.linalg.solve(res.final_P, e)))
+    lo, hi = mean_bounds95(n_seeds, 6)
+    return float(np.mean(final)), (lo, hi)
+
+
 def bench_sun_earth_filter():
     from filters.sun_earth_filter import DEFAULT_FREE, SunEarthSettings, track_rows
     from tests import test_sun_earth_filter as T
@@ -100,6 +117,12 @@ def bench_sun_earth_filter():
     out = []
     for rate in (1.0, 10.0):
         out.extend(_case(rate))
+    for rate in (1.0, 10.0):
+        for kind in ("ekf", "ukf"):
+            m, (lo, hi) = multi_seed_nees(rate, kind=kind)
+            out.append((f"sun/earth {kind.upper()}, {rate:g} deg/day: final NEES over 20 seeded records (3 orbits)",
+                        f"mean {m:.2f}", "truth drawn from the process model, start from the prior",
+                        f"95 % {lo:.2f}-{hi:.2f} ({'met' if lo <= m <= hi else 'NOT met'})"))
     return out
 
 
