@@ -18,9 +18,10 @@ and its 1-sigma). The final estimate is referred back to the tape epoch
 against a simulation truth (and, with ``--labels-from-truth``, initialises
 from its labels instead of identification). Default free set: the
 configuration's ``[solve] free`` plus ``sddot_deg_s2``. A tape file (without
-``--stream``) can run through the batched whole-tape engine with ``--engine scan``
-(:mod:`filters.scan_filter`, the same associations and estimates as the per-pulse
-filter); the solution records the engine. Importing this
+``--stream``) runs through the batched whole-tape engine by default (``--engine scan``,
+:mod:`filters.scan_filter`: the batch solution of the same pulses, the per-pulse filter's
+association decisions on > 99.5 % of the pulses); ``--engine per-pulse`` runs one pulse at a
+time, as ``--stream`` and ``-`` always do. The solution records the engine. Importing this
 module does not import jax.
 """
 from __future__ import annotations
@@ -51,10 +52,11 @@ def register(subparsers) -> None:
                    help="initial covariance = batch covariance of the first data set times this (default 100)")
     p.add_argument("--aem", help="also write a CCSDS AEM (KVN, SPIN) of the final estimate over the pass")
     p.add_argument("--aem-step", type=float, default=1.0, help="AEM sample step in seconds (default 1)")
-    p.add_argument("--engine", choices=("scan", "per-pulse"), default="per-pulse",
-                   help="'per-pulse' (default) or 'scan': the batched whole-tape engine for a tape file "
-                        "(association and filter batched per data set, the same associations and estimates); "
-                        "--stream and '-' run per pulse")
+    p.add_argument("--engine", choices=("scan", "per-pulse"), default=None,
+                   help="'scan' (default for a tape file): the batched whole-tape engine (association and filter "
+                        "batched per data set; the batch solution of the same pulses, the per-pulse engine's "
+                        "decisions on > 99.5 %% of the pulses), or 'per-pulse' (one pulse at a time; the default, "
+                        "and the only engine, with --stream or '-')")
     p.set_defaults(func=cmd_track)
 
 
@@ -157,6 +159,8 @@ def cmd_track(args) -> int:
               file=sys.stderr, flush=True)
 
     engine = args.engine
+    if engine is None:
+        engine = "per-pulse" if (args.stream or rows is not None) else "scan"
     if engine == "scan" and (args.stream or rows is not None):
         raise UsageError("--engine scan needs a tape file without --stream (it processes whole data sets)")
     try:

@@ -135,9 +135,11 @@ def is_filter(doc) -> bool:
 
 def rerun_filter(doc, tape, config, truth=None, inflate=100.0):
     """Per-update NIS, innovations, S and (with a truth) NEES of a filter
-    solution, recomputed by running :class:`filters.sequential.Tracker` with
-    the settings in the file (filter kind, free set, process noise; the
-    initial-covariance inflation is not stored: ``inflate``, track's default)."""
+    solution, recomputed by running the engine that wrote it (the file's
+    ``engine``: :func:`filters.scan_filter.track_tape_scan` for "scan", else
+    :class:`filters.sequential.Tracker` pulse by pulse) with the settings in
+    the file (filter kind, free set, process noise; the initial-covariance
+    inflation is not stored: ``inflate``, track's default)."""
     from filters import sequential as sq
     from filters.consistency import nees
 
@@ -154,12 +156,19 @@ def rerun_filter(doc, tape, config, truth=None, inflate=100.0):
 
         rotation = mean_of_date_rotation(time_from_utc(tape.epoch))
     init = sq.batch_initializer(config, layout.free, rotation=rotation, frame=config.frame)
-    tr = sq.Tracker(tape.epoch, config, layout.free, settings, initializer=init, inflate=inflate, rotation=rotation)
-    for i, (sid, t, kind_, w) in enumerate(zip(tape.set_id.tolist(), tape.t.tolist(), tape.kind.tolist(),
-                                               tape.width.tolist())):
-        tr.push(sid, t, kind_, w, i)
-    tr.finish()
-    res = sq.result_of(tr, smooth=False)
+    if doc.get("engine") == "scan":          # the engine that wrote the file (spintrack track's default)
+        from filters.scan_filter import track_tape_scan
+
+        res = track_tape_scan(tape, config, layout.free, settings, initializer=init, inflate=inflate,
+                              rotation=rotation)
+    else:
+        tr = sq.Tracker(tape.epoch, config, layout.free, settings, initializer=init, inflate=inflate,
+                        rotation=rotation)
+        for i, (sid, t, kind_, w) in enumerate(zip(tape.set_id.tolist(), tape.t.tolist(), tape.kind.tolist(),
+                                                   tape.width.tolist())):
+            tr.push(sid, t, kind_, w, i)
+        tr.finish()
+        res = sq.result_of(tr, smooth=False)
     out = {"t_s": np.array([u.t for u in res.updates]), "nis": np.array([u.nis for u in res.updates]),
            "innovation_us": np.array([u.innovation_s for u in res.updates]) * 1e6,
            "S_us2": np.array([u.S_s2 for u in res.updates]) * 1e12}

@@ -913,9 +913,12 @@ class _Run:
             if ukf:
                 ukf_priors = (xp, Pp)
             ncl_before = ncl0 + np.concatenate([[0], np.cumsum(~w)[:-1]])
-            W = res["idx"]
-            sp.win_group = group[W, kb[W]]
-            wl = sp.width_ratio(ar, W, first_clutter)
+            if not settled:
+                # the width models with the set's associations before each pulse (after settling, the few
+                # changed associations leave them as they are)
+                W = res["idx"]
+                sp.win_group = group[W, kb[W]]
+                wl = sp.width_ratio(ar, W, first_clutter)
             v2, kb2, cb2, sb2, _, _, lim2 = sp.decide(xp, Pp, ncl_before, no_use, ar, wl)
             if not settled:
                 first_clutter = ~v2
@@ -1165,8 +1168,7 @@ def _history(f) -> None:
            for k in ("t", "t_ref", "x_prior", "P_prior", "x_post", "P_post", "tail")}
     t = col["t"]
     tau = t - col["t_ref"]
-    n = L.n
-    T = np.broadcast_to(np.eye(n), (K, n, n)).copy()
+    nc = L.nc
     M = np.zeros((K, 4, 4))
     t2 = tau * tau / 2.0
     for m in range(4):
@@ -1174,17 +1176,20 @@ def _history(f) -> None:
     M[:, 0, 1] = M[:, 1, 2] = M[:, 2, 3] = tau
     M[:, 0, 2] = M[:, 1, 3] = t2
     M[:, 0, 3] = t2 * tau / 3.0
-    ic = L.i_chain
-    if L.nc:
-        T[:, ic[0]:ic[-1] + 1, ic[0]:ic[-1] + 1] = M[:, :L.nc, :L.nc]
+    ic = np.asarray(L.i_chain, dtype=int)
+    Mc = M[:, :nc, :nc]
     out = {"t": t.tolist()}
-    tails = col["tail"].reshape(K, 4 - L.nc)
-    Tt = np.transpose(T, (0, 2, 1))
+    tails = col["tail"].reshape(K, 4 - nc)
     for key in ("prior", "post"):
         x = col["x_" + key]
         P = col["P_" + key]
-        xs = np.einsum("kij,kj->ki", T, x)
-        Ps = T @ P @ Tt
+        # T = identity but the chain block (Mc): only the chain rows and columns change
+        xs = x.copy()
+        Ps = P.copy()
+        if nc:
+            xs[:, ic] = np.einsum("kab,kb->ka", Mc, x[:, ic])
+            Ps[:, ic, :] = np.einsum("kab,kbj->kaj", Mc, P[:, ic, :])
+            Ps[:, :, ic] = np.einsum("kjb,kab->kja", Ps[:, :, ic], Mc)
         Ps = 0.5 * (Ps + np.transpose(Ps, (0, 2, 1)))
         if key == "post":
             chain = np.einsum("kij,kj->ki", M, np.concatenate([x[:, ic], tails], axis=1))

@@ -1,7 +1,8 @@
 """The batched whole-tape engine (filters.scan_filter) against the per-pulse filter (issue 5, speed).
 
 References: the per-pulse EKF/UKF of filters.sequential on the same seeded ats3-day269 pass (the
-engine must reproduce its associations and estimates), the batch solver on the same associated pulses,
+engine must take the same association decisions on > 99.5 % of the pulses, the issue's requirement, and
+land within a small fraction of a sigma of its estimates), the batch solver on the same associated pulses,
 the truth labels of the simulation (noise pulses among the updates against the Poisson bound of noise
 falling inside the gates), numpy/LAPACK for the vectorised linear algebra and the jax implementation of
 the crossing azimuths.
@@ -53,12 +54,12 @@ def runs():
 
 
 def test_same_estimates_and_associations_as_per_pulse(runs):
-    *_, out = runs
+    _, tape, _, out = runs
     for kind, (ref, res) in out.items():
         rows_ref = [u.row for u in ref.updates]
         rows = [u.row for u in res.updates]
         differ = len(set(rows_ref) ^ set(rows))
-        assert differ <= 0.002 * len(rows_ref), f"{kind}: {differ} associations differ of {len(rows_ref)}"
+        assert differ <= 0.005 * len(tape), f"{kind}: {differ} association decisions differ of {len(tape)} pulses"
         sig = ref.sigma()
         for k in FREE:
             d = _d(k, res.parameters[k], ref.parameters[k]) / sig[k]
@@ -173,3 +174,58 @@ def test_track_cli_engines_agree(runs, tmp_path):
     for k in FREE:
         d = _d(k, a["filter_parameters"][k], b["filter_parameters"][k]) / b["filter_sigma"][k]
         assert abs(d) < 0.05, f"{k}: scan - per-pulse = {d:.4f} sigma"
+
+
+def test_no_update_outside_its_acceptance_region(runs):
+    """No pulse that fails the gate or the clutter likelihood-ratio test under its actual prior updates the
+    state: every update's NIS is inside its recorded acceptance region (``nis_limit``: the gate, or where the
+    clutter test applies ``2 (log P_D N + log f_w - log rate)``, the region where the source hypothesis wins),
+    and that region is never wider than the chi-square gate."""
+    *_, out = runs
+    for kind, (_, res) in out.items():
+        nis = np.array([u.nis for u in res.updates])
+        lim = np.array([u.nis_limit for u in res.updates])
+        worst = float(np.max(nis - lim))
+        assert worst <= 1e-6, f"{kind}: an update {worst:.3g} past its acceptance region"
+        assert np.all(lim <= res.filter.gate + 1e-12), f"{kind}: acceptance region wider than the gate"
+
+
+def test_closed_form_gradient_matches_jax():
+    """The numpy residual and gradient (chain rule by hand) against jax's reverse-mode autodiff of the same
+    :func:`filters.sequential.transit_residual`, over random parameters, times, directions and slits."""
+    from models.jaxconfig import jax, jnp
+
+    rng = np.random.default_rng(5)
+    M = 400
+    q = (np.array([0.3, -0.2, 40.0, 600.0, 1e-3, 1e-6, 1.5, 62.0, 0.3])
+         + rng.normal(size=(M, 9)) * [0.5, 0.5, 100.0, 1.0, 1e-3, 1e-7, 0.2, 0.5, 0.2])
+    tau = rng.uniform(-1.0, 12.0, M)
+    d = rng.normal(size=(M, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    slit = rng.integers(0, 3, M).astype(float)
+    r, G = sf.residual_gradient(list(q.T), tau, d, slit)
+    rj, Gj = jax.vmap(jax.value_and_grad(lambda qq, t, dd, sl: sq.transit_residual(jnp, qq, t, dd, sl)))(q, tau, d, slit)
+    err_r = float(np.max(np.abs(r - np.asarray(rj))))
+    err_g = float(np.max(np.abs(G - np.asarray(Gj)) / np.max(np.abs(np.asarray(Gj)), axis=0)))
+    assert err_r < 1e-12, f"residual differs by {err_r:.2e} s"
+    assert err_g < 1e-12, f"gradient differs by {err_g:.2e} of its column scale"
+
+
+def test_history_and_update_records_as_the_filter_builds_them(runs):
+    """The engine's history (built from its arrays) equals :attr:`Filter.history`'s own conversion of the raw
+    per-update lists; the lazily created Update records behave as a list and point into that history."""
+    *_, out = runs
+    res = out["ekf"][1]
+    f = res.filter
+    fast = f.history
+    f._hist = None
+    ref = f.history
+    for k in ref:
+        a, b = np.array(fast[k]), np.array(ref[k])
+        scale = np.maximum(np.abs(b), 1e-300) if k.startswith("P") else 1.0
+        assert a.shape == b.shape and np.max(np.abs(a - b) / scale) < 1e-9, f"history {k} differs"
+    ups = res.updates
+    assert isinstance(ups, list) and len(ups) == len(list(ups)) == sum(1 for _ in ups)
+    ts = np.asarray(ref["t"])
+    ks = np.array([u.k for u in ups])
+    assert np.array_equal(ts[ks], np.array([u.t for u in ups])), "Update.k does not index the history"
