@@ -16,27 +16,39 @@ one pulse at a time:
 3. **Candidates** per set from the estimate at its start: the closed-form crossing azimuths of the fixed
    axis (:func:`crossing_azimuths_deg`, numpy) and the inverted cubic azimuth; per pulse the
    :data:`K_CANDIDATES` nearest transits (``searchsorted``), kept if they can enter the pulse's window.
-   Each candidate's batch residual ``r = g / (dg/dt)`` and its gradient come from one jitted, vectorised
-   jax call (reverse-mode autodiff of :func:`filters.sequential.transit_residual`), linearised at the
-   pulse's own prior (re-linearised when the prior moves past the per-pulse filter's tolerances).
-4. **Fixed point** (:class:`SetPass`): a pulse's association depends only on the pulses before it, through
-   its prior. Given the associations of the last iteration, every pulse's prior follows (the Kalman
-   recursion over the associated pulses: one jitted ``jax.lax.scan``, Joseph form, :func:`kalman_over`;
-   for the UKF the measurement rows are its statistical linearisation, ``H = Pxz^T P^-1``, ``R_eff = S -
-   H P H^T``, from the sigma points of each prior through the full residual -- the UKF's gain, update and
-   ``S``), and from the priors every pulse's association is decided again, vectorised over the set
-   (:meth:`SetPass.associate`: the held association compared under the prior without it, used transits,
-   clutter counts and width models accumulated over the pulses before). Repeated until nothing changes
-   (2-4 iterations after acquisition); if it does not settle within :data:`MAX_ITERATIONS` (a diffuse
-   prior: every update moves the state), the prefix whose decisions stopped changing is exact and kept,
-   and the set restarts after it. The result is the per-pulse filter's associations and estimates
-   (tests/test_scan_filter.py: identical associations, estimates within 0.003 sigma on seeded passes).
+   Each candidate's batch residual ``r = g / (dg/dt)`` and its gradient are linearised once per set at the
+   set's first state (GENTIME, :mod:`filters.sequential`): closed-form chain rule in numpy
+   (:func:`residual_gradient`, checked against jax's autodiff), predictions corrected to first order
+   ``r + J dx``; a pulse whose prior moves past the per-pulse filter's tolerances
+   (:data:`filters.sequential.RELINEARISE`) is re-linearised at it.
+4. **Association** (:meth:`_Run._one_pass`): every pulse of the set is associated under the prediction from
+   the set's first state (its covariance propagated by ``Q dt``; after acquisition the state moves by much
+   less than the gate within a set); given the associations, every pulse's prior follows from the Kalman
+   recursion over the associated pulses (one jitted ``jax.lax.scan``, Joseph form, :func:`kalman_over`; for
+   the UKF the measurement rows are its statistical linearisation, ``H = Pxz^T P^-1``, ``R_eff = S - H P
+   H^T``, from the sigma points of each prior through the full residual -- the UKF's gain, update and
+   ``S``). Under those priors every association is decided again, vectorised over the set
+   (:meth:`SetPass.decide`: window, gate, score with the detection prior and the width models accumulated
+   over the set's associations before each pulse, clutter likelihood-ratio and rare-source tests, one pulse
+   per transit -- the best score); changed decisions are adopted and the recursion re-run until at most
+   :data:`ONE_PASS_SETTLED` of the decisions still change (1-3 rounds after acquisition). Last, every update
+   is checked under its final prior and dropped (the recursion re-run without it) if its decision no longer
+   holds: no pulse that fails the gate, the window or the clutter test under its actual prior updates the
+   state. Not bit-identical to the per-pulse filter (which holds an association until its gate closes and
+   compares the next pulse under the prior without it): on the seeded passes of tests/test_scan_filter.py
+   and bench_sequential the decisions agree on > 99.5 % of the pulses and the estimates agree with the batch
+   solution of the same pulses. When the decisions do not settle within :data:`ONE_PASS_ROUNDS` rounds (a
+   diffuse prior) the set falls back to the exact fixed point of the per-pulse filter (:class:`SetPass`,
+   :meth:`_Run._fixed_point`: associations including the held-association rule, iterated until nothing
+   changes; if that does not settle within :data:`MAX_ITERATIONS` the prefix whose decisions stopped
+   changing is exact and kept, and the set restarts after it).
 5. **Divergence** as the tracker's tests, on the set's outputs in numpy (windowed NIS every 10 updates,
    starvation, association rate); the set is cut at the first failing pulse, the segment closed and the
    tracker's acquisition restarts on the rest of the set.
 
-The history (priors and posteriors per update), ``Update`` records (NIS and its acceptance region), width
-models, clutter count and the final state land in an ordinary :class:`~filters.sequential.Filter`, so
+The history (priors and posteriors per update, converted from the engine's arrays), ``Update`` records (NIS
+and its acceptance region; created in bulk when first read, :class:`LazyUpdates`), width models, clutter count
+and the final state land in an ordinary :class:`~filters.sequential.Filter`, so
 :func:`filters.sequential.result_of` (RTS smoother, consistency block) works unchanged. Settings the engine
 does not implement (``lookahead=False``, spin-acceleration process noise) fall back to the per-pulse engine.
 Why not one ``lax.scan`` step per pulse: on XLA:CPU a bare 7-state Joseph step costs ~3 us and the full

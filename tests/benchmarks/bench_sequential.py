@@ -274,10 +274,13 @@ def filterpy_peer(sp, tape, cfg, initial, alpha=None):
 
 def scan_speed(seed=7, repeats=3, n_sets=(4, 8)):
     """The whole-tape scan engine: pulses per second (best of ``repeats`` after a warm-up for the jit
-    compilations), association and sky directions included, initialisation excluded (``initial=`` from set
-    1's batch solution, its sources and detection counts), and its agreement with the per-pulse engine on
-    the same tape: max |scan - per-pulse| / sigma over the free parameters and the rows associated
-    differently."""
+    compilations; wall clock, and the process's CPU time alongside, since the 2-core machine is shared),
+    association and sky directions included, initialisation excluded (``initial=`` from set 1's batch
+    solution, its sources and detection counts); the per-pulse engine timed in the same run (best of 1 after
+    its warm-up) and the load average at the time; its agreement with the per-pulse engine on the same tape:
+    max |scan - per-pulse| / sigma over the free parameters and the rows associated differently. The timed
+    region ends with :func:`track_tape_scan`'s result; its Update records are created when first read
+    (:class:`filters.scan_filter.LazyUpdates`): ``pulses_per_s_records`` includes creating them."""
     from filters import scan_filter as sf
     from filters import sequential as sq
 
@@ -291,18 +294,26 @@ def scan_speed(seed=7, repeats=3, n_sets=(4, 8)):
         n_p = int(np.sum(tape.kind == "pulse"))
         for kind in ("ekf", "ukf"):
             settings = sq.FilterSettings(kind=kind)
+            sq.track_tape(tape, cfg, FREE, settings, initial=initial)                # warm-up (jit, tables)
+            t0 = time.perf_counter()
             ref = sq.track_tape(tape, cfg, FREE, settings, initial=initial)
+            per_pulse = n_p / (time.perf_counter() - t0)
             sf.track_tape_scan(tape, cfg, FREE, settings, initial=initial)          # warm-up (jit)
-            best = np.inf
+            best = best_cpu = best_rec = np.inf
             for _ in range(repeats):
-                t0 = time.perf_counter()
+                t0, c0 = time.perf_counter(), time.process_time()
                 res = sf.track_tape_scan(tape, cfg, FREE, settings, initial=initial)
-                best = min(best, time.perf_counter() - t0)
+                t1, c1 = time.perf_counter(), time.process_time()
+                len(res.updates[:1])                                                 # the Update records
+                best_rec = min(best_rec, time.perf_counter() - t0)
+                best, best_cpu = min(best, t1 - t0), min(best_cpu, c1 - c0)
             sig = ref.sigma()
             diff = max(abs(_d(k, res.parameters[k], ref.parameters[k])) / sig[k] for k in FREE)
             rows_ref = {u.row for u in ref.updates}
             rows_scan = {u.row for u in res.updates}
-            out[(ns, kind)] = {"pulses": n_p, "pulses_per_s": n_p / best, "updates": len(res.updates),
+            out[(ns, kind)] = {"pulses": n_p, "pulses_per_s": n_p / best, "pulses_per_s_cpu": n_p / best_cpu,
+                               "pulses_per_s_records": n_p / best_rec, "per_pulse_pulses_per_s": per_pulse,
+                               "load_average": os.getloadavg()[0], "updates": len(res.updates),
                                "updates_per_s": len(res.updates) / best, "max_diff_sigma": diff,
                                "rows_differ": len(rows_ref ^ rows_scan)}
     return out
@@ -326,7 +337,9 @@ def main():
     print("speed", {k: v for k, v in sp.items() if not k.endswith("_tracker")})
     print("filterpy peer", {k: v for k, v in peer.items() if k != "scan"})
     for (ns, kind), r in peer["scan"].items():
-        print(f"scan engine {kind} {ns} sets: {r['pulses_per_s']:.0f} pulses/s ({r['pulses']} pulses, "
+        print(f"scan engine {kind} {ns} sets: {r['pulses_per_s']:.0f} pulses/s (CPU time {r['pulses_per_s_cpu']:.0f}, "
+              f"with the Update records {r['pulses_per_s_records']:.0f}; per-pulse engine "
+              f"{r['per_pulse_pulses_per_s']:.0f}; load average {r['load_average']:.1f}; {r['pulses']} pulses, "
               f"{r['updates']} updates), vs per-pulse max {r['max_diff_sigma']:.4f} sigma, {r['rows_differ']} rows "
               f"differ; filterpy peer ratio {r['updates_per_s'] / peer['peer_updates_per_s']:.1f} x")
     print("robustness", robustness())
@@ -359,7 +372,10 @@ def bench_sequential():
         e, u = peer["scan"][(ns, "ekf")], peer["scan"][(ns, "ukf")]
         rows.append((f"Tracking speed, whole tape, scan engine ({ns} sets; EKF / UKF)",
                      f"{e['pulses_per_s']:.0f} / {u['pulses_per_s']:.0f} pulses/s",
-                     f"filters.scan_filter, association and sky included, initialisation excluded; vs per-pulse "
+                     f"filters.scan_filter, association and sky included, initialisation excluded; CPU time "
+                     f"{e['pulses_per_s_cpu']:.0f} / {u['pulses_per_s_cpu']:.0f}, per-pulse engine in the same run "
+                     f"{e['per_pulse_pulses_per_s']:.0f} / {u['per_pulse_pulses_per_s']:.0f}, load average "
+                     f"{e['load_average']:.1f}; vs per-pulse "
                      f"max {max(e['max_diff_sigma'], u['max_diff_sigma']):.4f} sigma, "
                      f"{e['rows_differ'] + u['rows_differ']} rows associated differently; UKF vs filterpy "
                      f"{u['updates_per_s'] / peer['peer_updates_per_s']:.1f} x (updates/s)", ">= 200,000 / 50,000"))
