@@ -44,8 +44,9 @@ from filters.errors import InputError
 from models.attitude_explorer import ExplorerSpin
 
 SUN_GRID_S = 600.0
-DIRECT_WINDOW_S = 3000.0        # rotations for the direct solution: the first 50 min (about half an orbit)
+DIRECT_WINDOW_S = 14400.0       # rotations for the direct solution: the first 4 h (2.5 orbits: the false reflection moves with the Earth; 10 deg/day precession moves the axis 1.7 deg, inside the 2 deg match)
 DIRECT_MAX_ROTATIONS = 40
+MAX_ALTERNATIVES = 3            # rival axes of the direct solution tried by a base least-squares fit
 MAX_CLASSIFICATION_PASSES = 6
 ROBUST_K, ROBUST_PASSES = 3.0, 6   # rejection in the classification passes
 # Convergence: steps below 1e-3 sigma. The terminator residual (a maximum over a 64-point circle refined
@@ -281,6 +282,20 @@ class InitialApproximation:
     direct: object          # filters.moore_direct.MultiRotationSolution
     n_rotations: int
     spin_rate_deg_s: float
+    alternatives: list = field(default_factory=list)   # starting params of the rival axes, by support
+
+
+def _start_params(axis, rate, data, config):
+    from models.frames import H_matrix, xi_from_axis
+
+    xi1, xi2 = (float(v) for v in xi_from_axis(np.asarray(axis, dtype=float)))
+    # s0: at the first spike the Sun is in the fan, at the telescope's azimuth in the spin frame
+    u = np.asarray(H_matrix(xi1, xi2)) @ data.sun_at_spike[0]
+    az = float(np.degrees(np.arctan2(u[1], u[0])))
+    params = dict(ExplorerSpin.defaults)
+    params.update(xi1_deg=xi1, xi2_deg=xi2, s0_deg=(az - rate * float(data.t_sun[0])) % 360.0, sdot_deg_s=rate)
+    params.update(sensor_parameters(config))
+    return params
 
 
 def initial_approximation(data: SunEarthTape, config, window_s: float = DIRECT_WINDOW_S,
@@ -321,15 +336,26 @@ def initial_approximation(data: SunEarthTape, config, window_s: float = DIRECT_W
         rots = [rots[i] for i in np.unique(np.linspace(0, len(rots) - 1, max_rotations).round().astype(int))]
     ms = solve_rotations(rots)
     axis = np.asarray(ms.axis, dtype=float)
-    xi1, xi2 = (float(v) for v in xi_from_axis(axis))
-    # s0: at the first spike the Sun is in the fan, at the telescope's azimuth in the spin frame
-    u = np.asarray(H_matrix(xi1, xi2)) @ data.sun_at_spike[0]
-    az = float(np.degrees(np.arctan2(u[1], u[0])))
-    s0 = (az - rate * float(data.t_sun[0])) % 360.0
-    params = dict(ExplorerSpin.defaults)
-    params.update(xi1_deg=xi1, xi2_deg=xi2, s0_deg=s0, sdot_deg_s=rate)
-    params.update(sensor_parameters(config))
-    return InitialApproximation(params=params, axis=axis, direct=ms, n_rotations=len(rots), spin_rate_deg_s=rate)
+    params = _start_params(axis, rate, data, config)
+    # rivals: the other plausible axes of the rotations, clustered (2 deg), by the rotations supporting
+    # them; the vote can prefer the false reflection when the geometry changed little over the window
+    from filters.moore_direct import plausible_axes
+    from models.frames import angular_separation_deg
+
+    clusters = []
+    for r in rots:
+        for c in plausible_axes(r):
+            for cl in clusters:
+                if angular_separation_deg(cl[0], c) <= 2.0:
+                    cl[1] += 1
+                    break
+            else:
+                clusters.append([np.asarray(c, dtype=float), 1])
+    clusters.sort(key=lambda cl: -cl[1])
+    alternatives = [_start_params(c, rate, data, config) for c, n in clusters[:MAX_ALTERNATIVES]
+                    if angular_separation_deg(c, axis) > 2.0]
+    return InitialApproximation(params=params, axis=axis, direct=ms, n_rotations=len(rots), spin_rate_deg_s=rate,
+                                alternatives=alternatives)
 
 
 # ------------------------------------------------------------------ the solution
@@ -348,6 +374,40 @@ class SunEarthSolution:
     n_ambiguous: int = 0             # earth edges left out as ambiguous (channel still changing)
 
 
+def _robust_cost(sol, sigma) -> float:
+    """Mean of min(z^2, 9) over every row: comparable between fits whatever their rejections and
+    row counts (candidates classify the edges differently)."""
+    z = sol.residual / np.where(sigma > 0, sigma, 1.0)
+    return float(np.mean(np.minimum(z * z, 9.0)))
+
+
+def _best_start(init, data, config, model, xtol, use_amplitudes, **solve_kw) -> dict:
+    """The direct solution's axis, or a rival of it when a base fit (axis, s0, sdot; sun and horizon
+    rows, robust) from the rival explains the whole record better (seen: one seed in seven over
+    6 h, where the first rotations voted for the reflection)."""
+    if not init.alternatives:
+        return init.params
+    base = ["xi1_deg", "xi2_deg", "s0_deg", "sdot_deg_s"]
+    best, best_cost = init.params, None
+    for p0 in [init.params] + list(init.alternatives):
+        channels, _ = classify_earth_edges(p0, data, model)
+        obs = build_observations(data, config, channels, use_amplitudes)
+        obs = obs.select(obs.kind != batch.KIND_EARTH_TERMINATOR)
+        try:
+            sol = batch.solve(obs, p0, base, model=model, reject_k=ROBUST_K, reject_passes=ROBUST_PASSES,
+                              xtol=xtol, **solve_kw)
+        except (ValueError, np.linalg.LinAlgError):
+            continue
+        cost = _robust_cost(sol, np.asarray(obs.sigma))
+        if best_cost is None or cost < best_cost:
+            best, best_cost = {**p0, **{k: sol.parameters[k] for k in base}}, cost
+    return best
+
+
+OPTIONAL_ATTITUDE_TERMS = ("nutation_deg", "nutation_phase_deg", "nutation_rate_deg_s", "roll_deg",
+                           "roll_amplitude_deg", "roll_rate_deg_s", "roll_phase_deg")
+
+
 def solve_tape(data: SunEarthTape, config, params0=None, free=None, reject_k: float | None = 2.0,
                max_passes: int = MAX_CLASSIFICATION_PASSES, use_amplitudes: bool = True,
                model=ExplorerSpin, xtol: float = XTOL_SUN_EARTH, **solve_kw) -> SunEarthSolution:
@@ -362,9 +422,15 @@ def solve_tape(data: SunEarthTape, config, params0=None, free=None, reject_k: fl
     solution. The final solve takes every row with the final channels and
     the caller's ``reject_k`` (None: no rejection)."""
     if params0 is None:
-        params0 = initial_approximation(data, config).params
+        init = initial_approximation(data, config)
+        params0 = _best_start(init, data, config, model, xtol, use_amplitudes, **solve_kw)
     params = {**batch.model_defaults(model), **sensor_parameters(config), **dict(params0)}
     free = list(config.solve.free) if free is None else list(free)
+    # the optional attitude terms (nutation, roll: "parameters the data can confirm or reject") join
+    # only the final solve, from the converged base solution: free from the start, at the direct
+    # solution's ~1 deg, a 1-deg roll walked the fit into a false minimum 100 deg away (chi2 320
+    # against 205 at the truth)
+    base_free = [k for k in free if k not in OPTIONAL_ATTITUDE_TERMS] or free
     channels, _ = classify_earth_edges(params, data, model)
     changed = []
     passes = 0
@@ -375,7 +441,7 @@ def solve_tape(data: SunEarthTape, config, params0=None, free=None, reject_k: fl
         # smooth (a maximum over the field's edge circle) and, near the limb-terminator junction, has
         # false local minima that hold the fit ~0.1 deg from the truth; horizon + sun rows have none
         obs = obs.select(obs.kind != batch.KIND_EARTH_TERMINATOR)
-        sol = batch.solve(obs, params, free, model=model, reject_k=ROBUST_K, reject_passes=ROBUST_PASSES,
+        sol = batch.solve(obs, params, base_free, model=model, reject_k=ROBUST_K, reject_passes=ROBUST_PASSES,
                           xtol=xtol, **solve_kw)
         params = dict(sol.parameters)
         new, _ = classify_earth_edges(params, data, model)

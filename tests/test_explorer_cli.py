@@ -65,3 +65,35 @@ def test_track_follows_it_consistently(record):
     n = c["nis_count"]
     lo, hi = chi2.ppf([0.0005, 0.9995], n) / n
     assert lo <= c["nis_mean"] <= hi, (c["nis_mean"], lo, hi, n)
+
+
+@pytest.mark.parametrize("roll_deg", [0.0, 1.0])
+def test_residual_roll_confirmed_or_rejected_by_the_data(roll_deg):
+    """Moore's optional residual roll (about the telescope axis) as a free parameter: on a record
+    without roll the estimate is consistent with zero (within 3 sigma), on one with a 1 deg roll it
+    is recovered within 3 sigma and detected (|estimate| > 3 sigma). Seed 4 is also a record whose
+    first rotations vote for the reflected axis: the rival axes' base fits pick the true one."""
+    import dataclasses
+
+    from filters import sun_earth_observations as seo
+    from filters.config import load_config
+    from filters.scenarios import load_scenario
+    from filters.tape import Tape
+    from models.simulator_explorer import simulate_explorer
+
+    sc = dataclasses.replace(load_scenario("explorer11"), n_sets=12, roll_deg=roll_deg)
+    sim = simulate_explorer(sc, 4)
+    tape = Tape(epoch=sc.epoch, metadata={"format": "spintrack-tape/1", "epoch": sc.epoch}, set_id=sim.set_id,
+                t=sim.t, kind=sim.kind, width=sim.width, amplitude=sim.amplitude)
+    config = load_config(CONFIG)
+    data = seo.read_sun_earth_tape(tape, config)
+    free = FREE.split(",") + ["roll_deg"]
+    sol = seo.solve_tape(data, config, None, free).solution
+    est, sig = sol.parameters["roll_deg"], sol.sigma["roll_deg"]
+    assert sol.converged and abs(est - roll_deg) < 3.0 * sig, (est, sig)
+    if roll_deg:
+        assert abs(est) > 3.0 * sig, (est, sig)
+    truth_axis = ra_dec_to_axis(sim.truth["parameters"]["ra_deg"], sim.truth["parameters"]["dec_deg"])
+    from models.attitude_explorer import ExplorerSpin
+
+    assert float(angular_separation_deg(ExplorerSpin.spin_axis(sol.parameters), truth_axis)) < 1.0
