@@ -1,8 +1,10 @@
 """Orbit from Moon-egress (or probe) transits: batch differential correction (seed 001, Ch. 4 I.A.3).
 
 The unknowns are the spacecraft state at the orbit epoch ``x0 = (r, v)``
-(GCRS km, km/s; 6), optionally the per-(day, slit) Moon time corrections
-of Chapter 2 E / Table 4-IX (``estimate_corrections``), and for a probe
+(GCRS km, km/s; 6), optionally the Moon time corrections of Chapter 2 E /
+Table 4-IX: one per (day, slit) (``estimate_corrections``, Table 4-IX's
+form) or the few coefficients of the phase law (``correction_model="phase"``:
+``c = a_j + b_j (90 - i) / 90``, i the Moon's phase angle), and for a probe
 the right ascension and declination of its ejection (8 unknowns with
 ``x0``: the form of eq. 16).  Each observation is a measured transit time
 with the attitude of its data set *given* (from the attitude solver or a
@@ -129,6 +131,10 @@ class OrbitSolution:
     history: list = field(default_factory=list)
     trajectory: object = None
     elapsed_s: float = 0.0
+    correction_model: str = "none"                          # none | day-slit | phase
+    phase_coefficients_us: dict = field(default_factory=dict)  # "a1".."a3", "b1".."b3" (or "b") -> (value, sigma)
+    phase_deg: np.ndarray | None = None                     # Moon phase angle per row (phase model)
+    nonlinearity: dict | None = None                        # see _nonlinearity (nonlinearity_check=True)
 
     @property
     def sigma(self) -> np.ndarray:
@@ -186,15 +192,29 @@ class _Problem:
         if probe is not None:
             self.names += ["ejection_ra_deg", "ejection_dec_deg"]
         self.groups = []
-        if estimate_corrections:
-            self.groups = sorted({(d, int(s)) for d, s in zip(obs.day, obs.slit)})
-            self.names += [f"c_{d}_slit{s}_us" for d, s in self.groups]
         self.n_state = 8 if probe is not None else 6
-        index = {g: i for i, g in enumerate(self.groups)}
-        self.C = np.zeros((len(obs), len(self.groups)))
-        for i, (d, s) in enumerate(zip(obs.day, obs.slit)):
-            if self.groups:
-                self.C[i, index[(d, int(s))]] = 1.0
+        self.phase_f = None
+        if isinstance(estimate_corrections, tuple) and estimate_corrections[0] == "phase":
+            # Ch. 2 E phase law: c = a_j + b_j f(i) (or a common b): a known design, few unknowns
+            _, f, common = estimate_corrections
+            self.phase_f = np.asarray(f, dtype=np.float64)
+            slits = sorted({int(s) for s in obs.slit})
+            cols = [("a", j) for j in slits] + ([("b", 0)] if common else [("b", j) for j in slits])
+            self.groups = cols
+            self.names += [f"phase_{k}_slit{j}_us" if j else "phase_b_us" for k, j in cols]
+            self.C = np.zeros((len(obs), len(cols)))
+            for c_i, (k, j) in enumerate(cols):
+                on = (obs.slit == j) if j else np.ones(len(obs), dtype=bool)
+                self.C[:, c_i] = np.where(on, 1.0 if k == "a" else self.phase_f, 0.0)
+        else:
+            if estimate_corrections:
+                self.groups = sorted({(d, int(s)) for d, s in zip(obs.day, obs.slit)})
+                self.names += [f"c_{d}_slit{s}_us" for d, s in self.groups]
+            index = {g: i for i, g in enumerate(self.groups)}
+            self.C = np.zeros((len(obs), len(self.groups)))
+            for i, (d, s) in enumerate(zip(obs.day, obs.slit)):
+                if self.groups:
+                    self.C[i, index[(d, int(s))]] = 1.0
         self.correction_apriori_us = correction_apriori_us
 
     def evaluate(self, p, mask=None):
@@ -246,13 +266,21 @@ def _normal_solve(J, r, w, rcond=1e-12, prior=None):
 def solve_orbit(obs: NavObservations, x0_guess, epoch, *, force_model=None, tables=None, step_s=None,
                 estimate_corrections=False, correction_apriori_us=None, probe: ProbeSetup | None = None,
                 max_iterations=MAX_ITERATIONS, xtol=XTOL_SIGMA, arc_extension=False, reject_k=None,
-                tau_end_s=None, area_to_mass_m2_kg=0.01) -> OrbitSolution:
+                tau_end_s=None, area_to_mass_m2_kg=0.01, correction_model=None, phase_common_slope=False,
+                nonlinearity_check=False) -> OrbitSolution:
     """Batch differential correction of the state at ``epoch`` (a skyfield Time; tau = 0).
 
     ``force_model``/``tables``: as built by :func:`models.orbit.forces.build_force_model`
     and :func:`models.orbit.measurements.moon_tables` over the arc (built here if None);
-    ``correction_apriori_us``: a-priori sigma of the time corrections (None: unconstrained);
-    ``reject_k``: after convergence drop transits beyond k x RMS and re-solve once.
+    ``correction_model``: None (``"day-slit"`` if ``estimate_corrections`` else ``"none"``),
+    ``"day-slit"`` (one free correction per (day, slit), Table 4-IX's form) or ``"phase"``
+    (the Ch. 2 E phase law ``c = a_j + b_j (90 - i)/90``, i the Moon's phase angle seen from the
+    spacecraft on the first-guess orbit: 6 unknowns, 4 with ``phase_common_slope``);
+    ``correction_apriori_us``: a-priori sigma of the time corrections / phase-law coefficients
+    (None: unconstrained);
+    ``reject_k``: after convergence drop transits beyond k x RMS and re-solve once;
+    ``nonlinearity_check``: measure the second-order term of the residuals over the 1-sigma
+    ellipsoid (12 extra propagations; :attr:`OrbitSolution.nonlinearity`).
     """
     import time as _time
 
@@ -272,7 +300,19 @@ def solve_orbit(obs: NavObservations, x0_guess, epoch, *, force_model=None, tabl
         force_model = build_force_model(epoch, -2 * step_s, (n_steps + 2) * step_s, area_to_mass_m2_kg=area_to_mass_m2_kg)
     if tables is None and probe is None:
         tables = M.moon_tables(epoch, -86400.0, n_steps * step_s + 86400.0)
-    problem = _Problem(obs, epoch, force_model, tables, step_s, n_steps, estimate_corrections, probe,
+    if correction_model is None:
+        correction_model = "day-slit" if estimate_corrections else "none"
+    if correction_model not in ("none", "day-slit", "phase"):
+        raise ValueError(f"solve_orbit: correction_model {correction_model!r} (want none, day-slit, phase)")
+    design = correction_model == "day-slit"
+    phase_deg = None
+    if correction_model == "phase":
+        if probe is not None:
+            raise ValueError("solve_orbit: the phase law is for Moon transits")
+        phase_deg = _phase_angles_deg(obs, epoch, force_model, x0_guess, step_s, n_steps)
+        from models.orbit.simulate_nav import phase_law_function
+        design = ("phase", phase_law_function(phase_deg), bool(phase_common_slope))
+    problem = _Problem(obs, epoch, force_model, tables, step_s, n_steps, design, probe,
                        correction_apriori_us)
     p = np.concatenate([np.asarray(x0_guess, dtype=float)[:6],
                         [] if probe is None else [probe.ra_deg, probe.dec_deg],
@@ -319,16 +359,71 @@ def solve_orbit(obs: NavObservations, x0_guess, epoch, *, force_model=None, tabl
     dof = max(int(mask.sum()) - p.size, 1)
     chi2 = float(np.sum(w * r[mask] ** 2))
     vf = chi2 / dof
-    corr = {}
-    for i, g in enumerate(problem.groups):
-        j = problem.n_state + i
-        corr[g] = (float(p[j]), float(np.sqrt(cov[j, j])))
+    corr, phase_coef = {}, {}
+    if problem.phase_f is None:
+        for i, g in enumerate(problem.groups):
+            j = problem.n_state + i
+            corr[g] = (float(p[j]), float(np.sqrt(cov[j, j])))
+    else:
+        sl = slice(problem.n_state, p.size)
+        for i, (k, j) in enumerate(problem.groups):
+            phase_coef[f"{k}{j}" if j else k] = (float(p[problem.n_state + i]),
+                                                  float(np.sqrt(cov[problem.n_state + i, problem.n_state + i])))
+        # the law's correction per (day, slit) at the day's mean phase, with its sigma: Table 4-IX's form
+        for d, s_ in sorted({(d, int(s_)) for d, s_ in zip(obs.day, obs.slit)}):
+            rows = (obs.day == d) & (obs.slit == s_)
+            g = problem.C[rows].mean(axis=0)
+            corr[(d, s_)] = (float(g @ p[sl]), float(np.sqrt(g @ cov[sl, sl] @ g)))
+    nonlin = _nonlinearity(problem, p, cov, w_all, mask) if nonlinearity_check else None
     return OrbitSolution(
         state=p[:6].copy(), names=problem.names, values=p.copy(), covariance=cov, covariance_scaled=cov * vf,
         variance_factor=vf, rms_residual_us=float(np.sqrt(np.mean(r[mask] ** 2)) * 1e6), residuals_us=r * 1e6,
         n_used=int(mask.sum()), iterations=total_iter, converged=converged, reason=reason, corrections_us=corr,
         probe_direction_deg=None if probe is None else (float(p[6]), float(p[7])), history=history,
-        trajectory=traj, elapsed_s=_time.perf_counter() - started)
+        trajectory=traj, elapsed_s=_time.perf_counter() - started, correction_model=correction_model,
+        phase_coefficients_us=phase_coef, phase_deg=phase_deg, nonlinearity=nonlin)
+
+
+def _phase_angles_deg(obs, epoch, force_model, x0_guess, step_s, n_steps):
+    """Moon phase angle (deg) per row, seen from the first-guess orbit at each data set's mean time."""
+    from models.jaxconfig import jnp
+    from models.orbit.integrate import interpolate_state, propagate_orbit
+    from models.orbit.simulate_nav import moon_phase_angle_deg
+
+    traj = propagate_orbit(force_model, 0.0, jnp.asarray(np.asarray(x0_guess, dtype=float)[:6]), step_s, n_steps,
+                           False)
+    keys, inv = np.unique(np.stack([obs.day, obs.set_key.astype(str)], axis=1), axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    tau = np.array([obs.tau_s[inv == k].mean() for k in range(len(keys))])
+    r = np.array([np.asarray(interpolate_state(traj, float(t)))[:3] for t in tau])
+    return moon_phase_angle_deg(epoch, tau, r)[inv]
+
+
+def _nonlinearity(problem, p, cov, w_all, mask):
+    """Second-order term of the residuals over the 1-sigma ellipsoid of the orbit state.
+
+    For each principal axis u_k of the state covariance (scaled to 1 sigma),
+    ``e2 = (r(p + u) + r(p - u)) / 2 - r(p)`` is the curvature of the
+    model; ``sqrt(sum w e2^2)`` is its size in noise units (the Bates-Junkins
+    kind of nonlinearity index).  Well above ~0.3 the linear covariance no
+    longer describes the error: the least-squares minimum moves with the
+    second-order term by as much as the noise does, and
+    (x - truth)^T P^-1 (x - truth) exceeds its chi-square law even though the
+    cost difference at the truth (the likelihood ratio) keeps it.
+    """
+    w = w_all[mask]
+    r0, _, _ = problem.evaluate(p, mask)
+    vals, vecs = np.linalg.eigh(cov[:6, :6] / np.outer(np.sqrt(np.diag(cov[:6, :6])), np.sqrt(np.diag(cov[:6, :6]))))
+    d = np.sqrt(np.diag(cov[:6, :6]))
+    out = []
+    for k in range(6):
+        u = np.zeros(p.size)
+        u[:6] = d * vecs[:, k] * np.sqrt(max(vals[k], 0.0))
+        rp, _, _ = problem.evaluate(p + u, mask)
+        rm, _, _ = problem.evaluate(p - u, mask)
+        e2 = 0.5 * (rp + rm) - r0
+        out.append(float(np.sqrt(np.sum(w * e2**2))))
+    return {"per_axis": out, "max": float(max(out)), "linear": bool(max(out) < 0.3)}
 
 
 def _prior_rows(prior, p):

@@ -20,6 +20,10 @@ force model (:mod:`models.orbit.forces`):
   (5 us as the simulator; Ch. 2 E found 1-7 us set-to-set), and optional
   per-(day, slit) biases with the sign of Table 4-IX (``measured = true -
   correction``: the correction is added to the measured time);
+- optional time corrections from the Chapter 2 E phase law
+  (``phase_law_us``: ``c_j = a_j + b_j (90 - i) / 90`` with ``i`` the
+  Moon's phase angle seen from the spacecraft, see
+  :func:`phase_law_correction_us`), added to the per-(day, slit) ones;
 - optional attitude errors: the navigator is given per-set attitudes
   perturbed by Gaussian errors (``attitude_sigma``, degrees), as if from
   the star solution.
@@ -43,6 +47,10 @@ __all__ = [
     "tdb_seconds_after",
     "day_attitude",
     "simulate_moon_navigation",
+    "moon_phase_angle_deg",
+    "phase_law_function",
+    "phase_law_correction_us",
+    "fit_phase_law_to_table_4_ix",
 ]
 
 # Table 4-VIII: (date, initial, final hour UTC) of the Moon sightings.
@@ -93,6 +101,7 @@ class NavScenario:
     area_to_mass_m2_kg: float = 0.01
     slit: dict = field(default_factory=lambda: dict(SLIT_DAY270))
     initial_state: tuple | None = None                  # GCRS (6,) at the orbit epoch; None: geostationary point
+    phase_law_us: dict | None = None                    # {slit: (a_us, b_us)}: Ch. 2 E law; None: none
 
 
 @dataclass
@@ -204,6 +213,9 @@ def simulate_moon_navigation(scenario: NavScenario, seed: int, step_s=None) -> N
             keep &= (t_c >= t0) & (t_c <= t1)
             n = int(keep.sum())
             bias_us = np.array([((scenario.biases_us or {}).get((date, int(s))) or 0.0) for s in tr["slit"][keep]])
+            if scenario.phase_law_us:
+                i_deg = float(moon_phase_angle_deg(epoch, np.array([tau_mid]), x_mid[None, :3])[0])
+                bias_us = bias_us + phase_law_correction_us(i_deg, tr["slit"][keep], scenario.phase_law_us)
             t_true = t_c[keep]
             t_meas = t_true - bias_us * 1e-6 + rng.normal(0.0, scenario.sigma_us * 1e-6, n)
             rows["date"].extend([date] * n)
@@ -223,3 +235,97 @@ def simulate_moon_navigation(scenario: NavScenario, seed: int, step_s=None) -> N
         attitude_true=att_true, attitude_given=att_given, zeta_rad=cat("zeta"), width_s=cat("width"),
         truth_state=np.asarray(x0, dtype=float), truth_trajectory=traj, force_model=fm, tables=tables,
         bias_s=cat("bias"))
+
+
+def moon_phase_angle_deg(epoch, tau_s, r_sc_km):
+    """Phase angle of the Moon seen from the spacecraft (deg; 0 full, 180 new): Ch. 2 E, Figure 2-14.
+
+    The angle at the Moon between the Sun and the observer, from skyfield's
+    apparent Sun and Moon (DE421) seen from ``r_sc_km`` ((N, 3) GCRS km) at
+    ``tau_s`` (N,) TDB seconds after the skyfield Time ``epoch``.  The
+    spacecraft's parallax moves it by up to ~6 deg against the geocentric
+    value; an orbit error of 1000 km by ~0.15 deg.
+    """
+    from models.ephemeris import apparent_body
+    from models.timescales import timescale
+
+    tau = np.atleast_1d(np.asarray(tau_s, dtype=np.float64))
+    r = np.broadcast_to(np.asarray(r_sc_km, dtype=np.float64), (tau.size, 3))
+    times = timescale().tdb_jd(epoch.whole, epoch.tdb_fraction + tau / 86400.0)
+    m, dm = apparent_body("moon", times, r)
+    s, ds = apparent_body("sun", times, r)
+    to_obs = -np.atleast_2d(m) * np.atleast_1d(dm)[:, None]
+    to_sun = np.atleast_2d(s) * np.atleast_1d(ds)[:, None] + to_obs
+    cos_i = np.sum(to_obs * to_sun, axis=1) / (np.linalg.norm(to_obs, axis=1) * np.linalg.norm(to_sun, axis=1))
+    return np.degrees(np.arccos(np.clip(cos_i, -1.0, 1.0)))
+
+
+def phase_law_function(phase_deg):
+    """The known function of the phase law: ``f = (90 - i) / 90`` (+1 full, 0 quarter, -1 new).
+
+    Ch. 2 E (seed lines 681-692): "the correction is larger at full moon (0
+    degrees phase) than at new moon (180 deg phase) ... The simplest
+    relationship between the phase and the correction factor is a linear
+    relation between the two."
+    """
+    return (90.0 - np.asarray(phase_deg, dtype=np.float64)) / 90.0
+
+
+def phase_law_correction_us(phase_deg, slit, coefficients):
+    """Time correction (us, added to the measured time) ``c = a_j + b_j f(i)`` for slit ``j``.
+
+    ``coefficients``: {slit: (a_us, b_us)}; ``a_j`` the correction at
+    quarter phase, ``b_j`` its change from quarter to full (b > 0: larger at
+    full Moon, as the seed observes).
+
+    >>> float(phase_law_correction_us(0.0, 2, {2: (-10.0, 100.0)}))
+    90.0
+    """
+    f = phase_law_function(phase_deg)
+    slit = np.asarray(slit)
+    a = np.vectorize(lambda j: coefficients[int(j)][0], otypes=[float])(slit) if slit.size else np.zeros(0)
+    b = np.vectorize(lambda j: coefficients[int(j)][1], otypes=[float])(slit) if slit.size else np.zeros(0)
+    return a + b * f
+
+
+def fit_phase_law_to_table_4_ix(dates=None, common_slope=False, longitude_deg=-47.0):
+    """Least-squares fit of the phase law to Table 4-IX (data/tables/table_4-IX.csv).
+
+    The phase angle of each day is taken at the middle of its Table 4-VIII
+    window from the geostationary point (``longitude_deg``; the parallax of
+    an orbit error of 100 km is 0.015 deg).  ``dates``: the days to fit
+    (default every printed value, 28 of them); ``common_slope``: one ``b`` for
+    the three slits (4 coefficients instead of 6).  Returns ``(coefficients
+    {slit: (a_us, b_us)}, rows)`` with rows a list of dicts (date, slit,
+    phase_deg, table_us, law_us, residual_us).
+    """
+    from models.orbit.geostationary import geostationary_state
+    from models.seed_tables import load_table
+    from models.timescales import time_from_utc
+
+    windows = {d: 0.5 * (h0 + h1) for d, h0, h1 in TABLE_4_VIII}
+    table = load_table("4-IX")
+    rows = []
+    for rec in table:
+        date = str(rec["date"])
+        if dates is not None and date not in dates:
+            continue
+        t = time_from_utc(f"{date}T00:00:00Z", windows[date] * 3600.0)
+        x = geostationary_state(t, longitude_deg)
+        phase = float(moon_phase_angle_deg(t, np.zeros(1), x[None, :3])[0])
+        for j in (1, 2, 3):
+            c = float(rec[f"slit{j}_us"])
+            if np.isfinite(c):
+                rows.append({"date": date, "slit": j, "phase_deg": phase, "table_us": c})
+    f = phase_law_function([r["phase_deg"] for r in rows])
+    slit = np.array([r["slit"] for r in rows])
+    S = np.stack([slit == j for j in (1, 2, 3)], axis=1).astype(float)
+    A = np.hstack([S, f[:, None]] if common_slope else [S, S * f[:, None]])
+    y = np.array([r["table_us"] for r in rows])
+    coef, *_ = np.linalg.lstsq(A, y, rcond=None)
+    law = A @ coef
+    for r, v in zip(rows, law):
+        r["law_us"] = float(v)
+        r["residual_us"] = float(r["table_us"] - v)
+    b = [coef[3]] * 3 if common_slope else coef[3:6]
+    return {j: (float(coef[j - 1]), float(b[j - 1])) for j in (1, 2, 3)}, rows

@@ -8,7 +8,10 @@ seeded errors added to the measured times / given attitudes:
 * B: A + per-set attitude errors (xi1 1.5e-3, xi2 1.3e-3, s0 1e-3 deg,
   the size of a single-set star solution: formats.md's example sigmas);
 * C: B + Table 4-IX's corrections as uncorrected biases;
-* D: C with the 24 per-(day, slit) corrections estimated (100 us a-priori).
+* D: C with the 24 per-(day, slit) corrections estimated (100 us a-priori);
+* E: B + Table-4-IX-like biases from the Ch. 2 E phase law (its 6
+  coefficients fitted to Table 4-IX: 31 us rms residual), estimated with the
+  phase model (``correction_model="phase"``, no a-priori).
 
 For each: position error true - estimated over the arc (GCRS x, y, z as
 Figures 4-17/4-18, and radial/along/cross), during the sighting windows
@@ -35,7 +38,7 @@ def _errors(sol, sim):
     return d_all, rsw_all, d_obs, rsw_obs
 
 
-def _case(label, sim, obs, **kw):
+def _case(label, sim, obs, truth_coef=None, **kw):
     from filters import navigation as N
     from models.timescales import time_from_utc
 
@@ -51,6 +54,12 @@ def _case(label, sim, obs, **kw):
               f"max |dx,dy,dz| over 8 d {mx[0]:.1f}, {mx[1]:.1f}, {mx[2]:.1f} km; in windows {ob[0]:.1f}, "
               f"{ob[1]:.1f}, {ob[2]:.1f} km; max radial/along/cross {rsw[0]:.1f}/{rsw[1]:.1f}/{rsw[2]:.1f} km; "
               f"sigma(x0) {sol.sigma[0]:.1f}, {sol.sigma[1]:.1f}, {sol.sigma[2]:.1f} km")
+    if sol.nonlinearity is not None:
+        detail += f"; nonlinearity index {sol.nonlinearity['max']:.2f} (linear below 0.3)"
+    if sol.phase_coefficients_us:
+        detail += "; phase law " + ", ".join(f"{k} {v:.1f}+-{e:.1f}" for k, (v, e) in sol.phase_coefficients_us.items())
+        if truth_coef is not None:
+            detail += " (true " + ", ".join(f"a{j} {a:.1f}, b{j} {b:.1f}" for j, (a, b) in truth_coef.items()) + ") us"
     return (f"Moon navigation 8-day arc, {label}", f"converged in {elapsed:.1f} s" if sol.converged
             else f"NOT converged ({sol.reason}) {elapsed:.1f} s", detail,
             "tens of km, dz dominant (Figs 4-17/18); < 30 s")
@@ -89,6 +98,18 @@ def bench_navigation():
     rows.append(_case("C: B + Table 4-IX biases uncorrected", sim, c))
     rows.append(_case("D: C, 24 corrections estimated (100 us a-priori)", sim, c, estimate_corrections=True,
                       correction_apriori_us=100.0))
+    coef, fit_rows = S.fit_phase_law_to_table_4_ix([d for d, _, _ in S.ARC_1968])
+    e = N.observations_from_simulation(sim, attitude="true", sigma_us=5.0)
+    e.attitude = b.attitude.copy()
+    from models.orbit.integrate import interpolate_state
+    from models.timescales import time_from_utc
+
+    r_sc = np.array([np.asarray(interpolate_state(sim.truth_trajectory, float(t)))[:3] for t in e.tau_s])
+    phase = S.moon_phase_angle_deg(time_from_utc(sim.orbit_epoch_utc), e.tau_s, r_sc)
+    e.t = b.t - 1e-6 * S.phase_law_correction_us(phase, e.slit, coef)
+    fit_rms = float(np.sqrt(np.mean([r["residual_us"] ** 2 for r in fit_rows])))
+    rows.append(_case(f"E: B + phase-law biases (fit to Table 4-IX, rms {fit_rms:.1f} us), phase law estimated",
+                      sim, e, truth_coef=coef, correction_model="phase", nonlinearity_check=True))
     rows.insert(0, ("Simulate the 8-day Moon arc (Table 4-VIII windows, propagated orbit)", f"{t_sim:.1f} s",
                     f"{len(sim)} egress transits, {len(sim.attitude_true)} data sets", "-"))
     return rows
