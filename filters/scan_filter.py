@@ -1165,7 +1165,8 @@ def _scan_column(f, key: str) -> np.ndarray:
 
 def _history(f) -> None:
     """:attr:`sq.Filter.history` from the scan engine's arrays (the same conversion, without the per-update
-    lists): stored as the filter's cached history when the arrays hold every update."""
+    lists; priors, posteriors and chains as ``(K, ...)`` arrays, which index, iterate and convert as the
+    lists do): stored as the filter's cached history when the arrays hold every update."""
     parts = f.__dict__.get("_scan_parts")
     raw = f._raw
     K = len(raw["t"])
@@ -1181,36 +1182,40 @@ def _history(f) -> None:
     t = col["t"]
     tau = t - col["t_ref"]
     nc = L.nc
-    M = np.zeros((K, 4, 4))
-    t2 = tau * tau / 2.0
-    for m in range(4):
-        M[:, m, m] = 1.0
-    M[:, 0, 1] = M[:, 1, 2] = M[:, 2, 3] = tau
-    M[:, 0, 2] = M[:, 1, 3] = t2
-    M[:, 0, 3] = t2 * tau / 3.0
-    ic = np.asarray(L.i_chain, dtype=int)
-    Mc = M[:, :nc, :nc]
+    # the Taylor transition about each update time: term a becomes sum_b tau^(b-a) / (b-a)! term b
+    coef = [np.ones(K), tau, tau * tau / 2.0, tau ** 3 / 6.0]
+    ic = [int(i) for i in L.i_chain]
+
+    def shift(A, idx, axis):
+        out_ = A.copy()
+        at = (lambda i: (slice(None), i)) if axis == 1 else (lambda i: (slice(None), slice(None), i))  # noqa: E731
+        for i, ia in enumerate(idx):
+            acc = A[at(ia)].copy()
+            for j in range(i + 1, len(idx)):
+                acc += coef[j - i].reshape((K,) + (1,) * (acc.ndim - 1)) * A[at(idx[j])]
+            out_[at(ia)] = acc
+        return out_
+
     out = {"t": t.tolist()}
     tails = col["tail"].reshape(K, 4 - nc)
     for key in ("prior", "post"):
         x = col["x_" + key]
         P = col["P_" + key]
-        # T = identity but the chain block (Mc): only the chain rows and columns change
-        xs = x.copy()
-        Ps = P.copy()
+        # T = identity but the chain block: only the chain rows and columns change
         if nc:
-            xs[:, ic] = np.einsum("kab,kb->ka", Mc, x[:, ic])
-            Ps[:, ic, :] = np.einsum("kab,kbj->kaj", Mc, P[:, ic, :])
-            Ps[:, :, ic] = np.einsum("kjb,kab->kja", Ps[:, :, ic], Mc)
+            xs = shift(x, ic, 1)
+            Ps = shift(shift(P, ic, 1), ic, 2)
+        else:
+            xs, Ps = x.copy(), P.copy()
         Ps = 0.5 * (Ps + np.transpose(Ps, (0, 2, 1)))
         if key == "post":
-            chain = np.einsum("kij,kj->ki", M, np.concatenate([x[:, ic], tails], axis=1))
+            chain = shift(np.concatenate([x[:, ic], tails], axis=1), [0, 1, 2, 3], 1)
             chain[:, 0] %= 360.0
-            out["chain"] = list(chain)
+            out["chain"] = chain
         if L.i_s is not None:
             xs[:, L.i_s] %= 360.0
-        out["x_" + key] = list(xs)
-        out["P_" + key] = list(Ps)
+        out["x_" + key] = xs
+        out["P_" + key] = Ps
     f._hist = out
 
 
