@@ -290,8 +290,9 @@ def _kf_kernel(n: int):
             # Joseph form (I - K H) P (I - K H)^T + R K K^T, expanded: P - K PH^T - PH K^T + S K K^T
             Pn = Pp - K[:, None] * PH[None, :] - PH[:, None] * K[None, :] + S * K[:, None] * K[None, :]
             Pn = 0.5 * (Pn + Pn.T)
-            dxn = dx + K * (z - jnp.sum(H * dx))
-            return (dxn, Pn, q), (dx, Pp, dxn, Pn)
+            nu = z - jnp.sum(H * dx)
+            dxn = dx + K * nu
+            return (dxn, Pn, q), (dx, Pp, dxn, Pn, nu, S)
 
         @jax.jit
         def run(P0, q, H, z, R, dt):
@@ -303,7 +304,7 @@ def _kf_kernel(n: int):
 
 
 def kalman_over(P0, qdiag, H, z, R, dt):
-    """``(dx_prior, P_prior, dx_post, P_post)`` per measurement (:func:`_kf_kernel`; rows padded to a
+    """``(dx_prior, P_prior, dx_post, P_post, innovation, S)`` per measurement (:func:`_kf_kernel`; rows padded to a
     power-of-two bucket with measurements of infinite variance)."""
     from models.sensors.base import bucket_size
 
@@ -592,12 +593,12 @@ class SetPass:
         if ukf_priors is not None:
             H, z, Reff, y_u, S_u = self._ukf_linearisation(idx, kb, *ukf_priors)
             nis_u = y_u * y_u / S_u
-        dx_prior, P_prior, dx_post, P_post = kalman_over(P0, self.qdiag, H, z, Reff, np.abs(dt))
+        dx_prior, P_prior, dx_post, P_post, nu, S_kf = kalman_over(P0, self.qdiag, H, z, Reff, np.abs(dt))
         x_post = x0 + dx_post
         x_prior = x0 + dx_prior
         if ukf_priors is None:
-            y = self.r[idx, kb[idx]] + np.einsum("an,an->a", H, x_prior - self.lin_x[idx])
-            S = np.einsum("ai,aij,aj->a", H, P_prior, H) + f.R
+            # the innovation of z = H dx + v is -(r + H (x_prior - lin)): the pulse time minus the prediction
+            y, S = -nu, S_kf
         else:
             y, S = y_u, S_u
         out.update(x_post=x_post, P_post=P_post, x_prior=x_prior, P_prior=P_prior, y=y, S=S,
