@@ -369,6 +369,8 @@ def _set_chain(given, t_ref):
 
 
 def _orbit_q_short(q, dt):
+    """Q (6, 6) of white acceleration (density q per axis) over a short ``dt``, the dynamics
+    neglected: q [[dt^3/3, dt^2/2], [dt^2/2, dt]]."""
     dt = abs(dt)
     Q = np.zeros((6, 6))
     I3 = np.eye(3)

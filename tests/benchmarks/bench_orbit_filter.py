@@ -7,7 +7,8 @@ The filter is given per-set attitudes perturbed by its priors (azimuth 0.05 deg,
 axis 0.02 deg) and the orbit 30 km / 2 m/s off (bench_navigation's PERTURB) with that sigma.
 
 Rows: the filter with stars (attitude estimated), filtered and RTS-smoothed, one pass and two
-(the second linearised about the first's smoothed estimate); the filter on the Moon transits alone with the true attitude (as the batch takes it), no process noise; the batch
+(the second linearised about the first's smoothed estimate); the filter on the Moon transits alone
+with the true attitude (as the batch takes it), no process noise, one and two passes; the batch
 (filters.navigation.solve_orbit, true attitude) on the same Moon transits.  Position errors true -
 estimated at the transit times (inside the windows: radial/along/cross worst), at the final transit,
 the final reported sigma, the NIS mean against its 95 % bounds, run time.
