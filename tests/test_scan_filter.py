@@ -229,3 +229,20 @@ def test_history_and_update_records_as_the_filter_builds_them(runs):
     ts = np.asarray(ref["t"])
     ks = np.array([u.k for u in ups])
     assert np.array_equal(ts[ks], np.array([u.t for u in ups])), "Update.k does not index the history"
+
+
+def test_fixed_point_fallback_reproduces_per_pulse(runs, monkeypatch):
+    """Sets whose associations do not settle fall back to the exact fixed point of the per-pulse filter
+    (forced here for every set): the per-pulse engine's associations exactly, its estimates to 0.01 sigma."""
+    sim, tape, cfg, out = runs
+    ref = out["ekf"][0]
+    monkeypatch.setattr(sf, "ONE_PASS_SETTLED", -1.0)
+    src, sl = list(sim.source), np.asarray(sim.slit)
+    init = sq.batch_initializer(cfg, FREE, labels=lambda rows: ([src[i] for i in rows], sl[rows]))
+    res = sf.track_tape_scan(tape, cfg, FREE, sq.FilterSettings(kind="ekf", process=sq.ProcessNoise.none()),
+                             initializer=init, inflate=1e4)
+    differ = len({u.row for u in ref.updates} ^ {u.row for u in res.updates})
+    assert differ == 0, f"{differ} associations differ from the per-pulse engine"
+    sig = ref.sigma()
+    worst = max(abs(_d(k, res.parameters[k], ref.parameters[k])) / sig[k] for k in FREE)
+    assert worst < 0.01, f"fixed point vs per-pulse: {worst:.4f} sigma"
