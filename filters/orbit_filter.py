@@ -684,20 +684,12 @@ def _linearise(obs, rows, a_lin, col9, t_ref, X_rows, Phi_rows, ref, tables, epo
 
 
 def rts_smooth_transitions(F, x_prior, P_prior, x_post, P_post) -> dict:
-    """Rauch-Tung-Striebel smoother with given transitions ``F[k]`` (k-1 -> k):
-    ``C_k = P[k] F[k+1]^T P_prior[k+1]^-1``, ``x_s[k] = x[k] + C_k (x_s[k+1] - x_prior[k+1])``,
-    ``P_s[k] = P[k] + C_k (P_s[k+1] - P_prior[k+1]) C_k^T`` (the recursion of
-    :func:`filters.sequential.rts_smooth`)."""
-    N = x_post.shape[0]
-    xs = np.array(x_post, copy=True)
-    Ps = np.array(P_post, copy=True)
-    for k in range(N - 2, -1, -1):
-        Pk, Pp = P_post[k], P_prior[k + 1]
-        C = np.linalg.solve(Pp.T, (Pk @ F[k + 1].T).T).T
-        xs[k] = x_post[k] + C @ (xs[k + 1] - x_prior[k + 1])
-        Pn = Pk + C @ (Ps[k + 1] - Pp) @ C.T
-        Ps[k] = 0.5 * (Pn + Pn.T)
-    return {"x": xs, "P": Ps}
+    """Rauch-Tung-Striebel smoother with given transitions ``F[k]`` (k-1 -> k, the orbit STM and a
+    zero block where a set's azimuth is re-initialised): :func:`filters.sequential.rts_recursion`."""
+    from filters.sequential import rts_recursion
+
+    out = rts_recursion(lambda k: F[k + 1], x_prior, P_prior, x_post, P_post)
+    return {"x": np.array(out["x"]), "P": np.array(out["P"])}
 
 
 # ------------------------------------------------------------------ simulated star transits

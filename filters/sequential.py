@@ -1012,30 +1012,42 @@ def joseph_update(x, P, H, y, S, R, I=None):
 
 
 # ------------------------------------------------------------------ smoother
-def rts_smooth(layout: Layout, history: dict, noise: ProcessNoise) -> dict:
-    """Rauch-Tung-Striebel fixed-interval smoother over a filter's history.
+def rts_recursion(transition_of, x_prior, P_prior, x_post, P_post, angle_index=None, reduce_angle=False) -> dict:
+    """The Rauch-Tung-Striebel fixed-interval recursion every filter here smooths with.
 
-    ``x_s[k] = x[k] + C_k (x_s[k+1] - x_prior[k+1])``, ``C_k = P[k] F_k^T P_prior[k+1]^-1``,
-    ``P_s[k] = P[k] + C_k (P_s[k+1] - P_prior[k+1]) C_k^T``. Returns ``{"t", "x", "P"}``
-    (azimuth terms about each time)."""
-    t = np.asarray(history["t"])
-    N = t.size
+    ``transition_of(k)``: F from step k to k + 1. ``C_k = P[k] F_k^T P_prior[k+1]^-1``,
+    ``x_s[k] = x[k] + C_k (x_s[k+1] - x_prior[k+1])``, ``P_s[k] = P[k] + C_k (P_s[k+1] - P_prior[k+1]) C_k^T``.
+    ``angle_index``: a state entry in degrees whose differences are wrapped to (-180, 180]
+    (``reduce_angle``: and whose smoothed value is reduced to [0, 360)). Returns ``{"x", "P"}``."""
+    N = len(x_post)
     xs = [None] * N
     Ps = [None] * N
-    xs[-1] = np.asarray(history["x_post"][-1]).copy()
-    Ps[-1] = np.asarray(history["P_post"][-1]).copy()
+    xs[-1] = np.array(x_post[-1], dtype=float, copy=True)
+    Ps[-1] = np.array(P_post[-1], dtype=float, copy=True)
     for k in range(N - 2, -1, -1):
-        F = transition(layout, t[k + 1] - t[k])
-        Pk = history["P_post"][k]
-        Pp = history["P_prior"][k + 1]
+        F = transition_of(k)
+        Pk = P_post[k]
+        Pp = P_prior[k + 1]
         C = np.linalg.solve(Pp.T, (Pk @ F.T).T).T
-        d = xs[k + 1] - history["x_prior"][k + 1]
-        if layout.i_s is not None:
-            d[layout.i_s] = wrap180(d[layout.i_s])
-        xs[k] = history["x_post"][k] + C @ d
+        d = xs[k + 1] - x_prior[k + 1]
+        if angle_index is not None:
+            d[angle_index] = wrap180(d[angle_index])
+        xs[k] = x_post[k] + C @ d
+        if angle_index is not None and reduce_angle:
+            xs[k][angle_index] %= 360.0
         P = Pk + C @ (Ps[k + 1] - Pp) @ C.T
         Ps[k] = 0.5 * (P + P.T)
-    return {"t": t, "x": xs, "P": Ps}
+    return {"x": xs, "P": Ps}
+
+
+def rts_smooth(layout: Layout, history: dict, noise: ProcessNoise) -> dict:
+    """Rauch-Tung-Striebel fixed-interval smoother over a filter's history (:func:`rts_recursion`
+    with the Taylor transition of :func:`transition`). Returns ``{"t", "x", "P"}`` (azimuth terms
+    about each time)."""
+    t = np.asarray(history["t"])
+    out = rts_recursion(lambda k: transition(layout, t[k + 1] - t[k]), history["x_prior"], history["P_prior"],
+                        history["x_post"], history["P_post"], layout.i_s)
+    return {"t": t, **out}
 
 
 def smoothed_state(layout: Layout, smoothed: dict, history: dict, k: int, fixed: dict) -> State:

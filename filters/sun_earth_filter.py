@@ -579,26 +579,14 @@ def state_at(layout: SunEarthLayout, params: Mapping, t: float) -> np.ndarray:
 
 # ------------------------------------------------------------------ smoother
 def rts_smooth(layout: SunEarthLayout, history: Mapping) -> dict:
-    """Rauch-Tung-Striebel smoother over the stored prior/posterior pairs (the recursion of
-    :func:`filters.sequential.rts_smooth` with this layout's F): ``C_k = P_k F_k^T Pp_{k+1}^-1``,
-    ``x_s[k] = x[k] + C_k (x_s[k+1] - xp[k+1])``, ``P_s[k] = P[k] + C_k (P_s[k+1] - Pp[k+1]) C_k^T``."""
+    """Rauch-Tung-Striebel smoother over the stored prior/posterior pairs:
+    :func:`filters.sequential.rts_recursion` with this layout's F."""
+    from filters.sequential import rts_recursion
+
     t = np.asarray(history["t"])
-    N = t.size
-    xs, Ps = [None] * N, [None] * N
-    xs[-1] = np.asarray(history["x_post"][-1]).copy()
-    Ps[-1] = np.asarray(history["P_post"][-1]).copy()
-    for k in range(N - 2, -1, -1):
-        F = layout.transition(t[k + 1] - t[k])
-        Pk = history["P_post"][k]
-        Pp = history["P_prior"][k + 1]
-        C = np.linalg.solve(Pp.T, (Pk @ F.T).T).T
-        d = xs[k + 1] - history["x_prior"][k + 1]
-        d[layout.i_s] = wrap180(d[layout.i_s])
-        xs[k] = history["x_post"][k] + C @ d
-        xs[k][layout.i_s] %= 360.0
-        P = Pk + C @ (Ps[k + 1] - Pp) @ C.T
-        Ps[k] = 0.5 * (P + P.T)
-    return {"t": t, "x": xs, "P": Ps}
+    out = rts_recursion(lambda k: layout.transition(t[k + 1] - t[k]), history["x_prior"], history["P_prior"],
+                        history["x_post"], history["P_post"], layout.i_s, reduce_angle=True)
+    return {"t": t, **out}
 
 
 # ------------------------------------------------------------------ results and consistency
