@@ -217,6 +217,16 @@ def cmd_track(args) -> int:
     doc["engine"] = engine
     doc["process_noise"] = {"axis_arcsec_per_sqrt_h": noise.axis_arcsec_per_sqrt_h,
                             "slit_arcsec_per_sqrt_h": noise.slit_arcsec_per_sqrt_h}
+    warnings = list(doc.get("warnings") or [])
+    if doc["divergences"] >= 3 and len(res.updates) < 0.25 * max(res.n_pulses, 1):
+        fixed_slits = [k for k in ("gamma_deg", "sigma_deg", "epsilon_deg") if k not in res.layout.free]
+        hint = (f"; the slit angles {', '.join(fixed_slits)} are fixed at the configuration's nominal values: "
+                f"try --free with sigma_deg,epsilon_deg") if fixed_slits else ""
+        warnings.append(f"the model does not fit these pulses: {doc['divergences']} divergences, "
+                        f"{len(res.updates)} of {res.n_pulses} pulses used (the windowed NIS rose above its bound "
+                        f"after every re-acquisition){hint}")
+    if warnings:
+        doc["warnings"] = warnings
     write_solution(args.out, doc)
     if args.aem:
         from filters import export
@@ -228,4 +238,6 @@ def cmd_track(args) -> int:
     print(f"spintrack: track: {len(res.updates)} updates of {res.n_pulses} pulses, NIS mean "
           f"{cons['nis_mean']:.3f} (95 % {cons['nis_bounds95'][0]:.3f}-{cons['nis_bounds95'][1]:.3f}), "
           f"{doc['divergences']} divergence(s)", file=sys.stderr)
+    for w in warnings:
+        print(f"spintrack: warning: {w}", file=sys.stderr)
     return EXIT_OK
