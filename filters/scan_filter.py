@@ -418,6 +418,21 @@ class SetPass:
                 self.lw = np.where(wd > 0, np.log(np.where(wd > 0, wd, 1.0)), np.nan)
         self.win_group = np.zeros(0, dtype=np.int64)
         self._wcache = None
+        # the valid (pulse, candidate) pairs, in pulse order: the decisions are computed on these only
+        # (~1.2 per pulse of the K examined)
+        self.pr, self.pk = np.nonzero(cand["valid"])
+        self.pid = np.full((N, K), -1, dtype=np.int64)
+        self.pid[self.pr, self.pk] = np.arange(self.pr.size)
+        self.k0p = np.maximum(self.pid[ar, k0], 0)
+        self.cid_v = cand["cid"][self.pr, self.pk]
+        self.logp_v = cand["logp"][self.pr, self.pk]
+        self.group_v = cand["group"][self.pr, self.pk]
+        self.lw_v = None if self.lw is None else self.lw[self.pr]
+        self._sync_pairs()
+
+    def _sync_pairs(self):
+        self.r_v = self.r[self.pr, self.pk]
+        self.J_v = self.J[self.pr, self.pk]
 
     def _linearise_pairs(self, rows, ks):
         """Residual and gradient of candidates ``(rows, ks)`` at the rows' linearisation points."""
@@ -431,6 +446,7 @@ class SetPass:
         i, k = np.nonzero(self.c["valid"] & sub[:, None])
         if i.size:
             self.r[i, k], self.J[i, k] = self._linearise_pairs(i, k)
+            self._sync_pairs()
 
     # ------------------------------------------------------------------
     def decide(self, xp, Pp, ncl_before, first_win, limit, wl):
@@ -441,19 +457,27 @@ class SetPass:
         score, y, S, nis_limit)``."""
         f, c = self.f, self.c
         s = f.settings
-        ar = np.arange(self.N)
-        y = self.r + (self.J @ (xp - self.lin_x)[:, :, None])[:, :, 0]
-        PH = self.J @ Pp
-        S = np.sum(PH * self.J, axis=2) + f.R
-        w = np.maximum(s.window_min_s, 6.0 * np.sqrt(S[ar, c["k0"]]))
+        N = self.N
+        ar = np.arange(N)
+        pr, J = self.pr, self.J_v
+        y = self.r_v + np.einsum("vn,vn->v", J, (xp - self.lin_x)[pr])
+        S = np.einsum("vj,vj->v", np.einsum("vi,vij->vj", J, Pp[pr]), J) + f.R
+        w = np.maximum(s.window_min_s, 6.0 * np.sqrt(S[self.k0p]))
         nis = y * y / S
-        ok = (c["valid"] & (np.abs(y) <= w[:, None]) & (nis <= f.gate)
-              & ~(first_win[c["cid"]] < limit[:, None]))
-        score = -0.5 * nis - 0.5 * np.log(S) + c["logp"] + wl
-        kb = np.argmax(np.where(ok, np.maximum(score, -1e300), -np.inf), axis=1)
-        has = ok[ar, kb]
-        sb, Sb, nb = score[ar, kb], S[ar, kb], nis[ar, kb]
-        nis_limit = np.full(self.N, f.gate)
+        ok = (np.abs(y) <= w[pr]) & (nis <= f.gate) & ~(first_win[self.cid_v] < limit[pr])
+        score = -0.5 * nis - 0.5 * np.log(S) + self.logp_v + wl
+        dense = np.full((N, self.K), -np.inf)
+        dense[pr, self.pk] = np.where(ok, np.maximum(score, -1e300), -np.inf)
+        kb = np.argmax(dense, axis=1)
+        bp = self.pid[ar, kb]
+        at = bp >= 0
+        bp = np.maximum(bp, 0)
+        has = at & ok[bp] if bp.size and ok.size else np.zeros(N, dtype=bool)
+        if ok.size:
+            sb, Sb, nb, yb = score[bp], S[bp], nis[bp], y[bp]
+        else:
+            sb, Sb, nb, yb = np.zeros(N), np.full(N, f.R), np.zeros(N), np.zeros(N)
+        nis_limit = np.full(N, f.gate)
         if s.clutter_test:
             test = Sb < 4.0 * f.R
             rate = (ncl_before + 1.0) / np.maximum(self.t - f._t_first, 1.0)
@@ -466,17 +490,16 @@ class SetPass:
                     p_d = np.exp(c["logp"][ar, kb])
                     q = rate * 2.0 * np.sqrt(np.maximum(nis_limit, 0.0) * Sb)
                     has &= ~(test & (p_d < 1.0) & (p_d < msp * (p_d + (1.0 - p_d) * q)))
-        return has, kb, c["cid"][ar, kb], sb, y[ar, kb], Sb, nis_limit
+        return has, kb, c["cid"][ar, kb], sb, yb, Sb, nis_limit
 
     def width_ratio(self, limit, W, first_clutter):
         """``log f_source(w) - log f_clutter(w)`` (:meth:`sq.Filter.width_log_ratio`) of every pulse's
         candidates, with the source models from the associations before pulse ``limit`` and the clutter
         model from the pulses before it whose first association found nothing (``first_clutter``), each
         on top of the filter's models from earlier sets; zeros without the width test."""
-        f = self.f
         if self.lw is None:
-            return np.zeros((self.N, self.K))
-        g = self.c["group"]                                    # (N, K) source * 3 + slit - 1
+            return np.zeros(self.pr.size)
+        g = self.group_v                                       # (V,) source * 3 + slit - 1 of the valid pairs
         big = self.N + 2
         ck = (W.tobytes(), self.win_group.tobytes(), first_clutter.tobytes())
         if self._wcache is None or self._wcache[0] != ck:
@@ -498,20 +521,20 @@ class SetPass:
             cc = np.concatenate([np.zeros((1, 3)), np.cumsum(np.stack([cnt, lwc, lwc * lwc], axis=1), axis=0)])
             self._wcache = (ck, base[g] - cum[lo], keys, cum, cc)
         _, base_lo, keys, cum, cc = self._wcache
-        q = g * big + limit[:, None]
-        hi = np.searchsorted(keys, q, side="left")
-        st = base_lo + cum[hi]                                 # (N, K, 3)
+        lim_v = limit[self.pr]
+        hi = np.searchsorted(keys, g * big + lim_v, side="left")
+        st = base_lo + cum[hi]                                 # (V, 3)
         # clutter model: cumulative over the pulses before
         b0 = self.wnoise
-        bst = np.array([b0[0], b0[0] * b0[1], b0[2] + b0[0] * b0[1] ** 2]) + cc[np.minimum(limit, self.N)]
+        bst = np.array([b0[0], b0[0] * b0[1], b0[2] + b0[0] * b0[1] ** 2]) + cc[np.minimum(lim_v, self.N)]
         nmin = sq.Filter.WIDTH_MIN_N
         floor = sq.Filter.WIDTH_SD_FLOOR
         with np.errstate(invalid="ignore", divide="ignore"):
-            na, nb_ = st[..., 0], bst[:, 0][:, None]
-            ma, mb = st[..., 1] / na, bst[:, 1][:, None] / nb_
-            sa = np.maximum(np.sqrt(np.maximum(st[..., 2] - na * ma * ma, 0.0) / (na - 1.0)), floor)
-            sb = np.maximum(np.sqrt(np.maximum(bst[:, 2][:, None] - nb_ * mb * mb, 0.0) / (nb_ - 1.0)), floor)
-            lw = self.lw[:, None]
+            na, nb_ = st[:, 0], bst[:, 0]
+            ma, mb = st[:, 1] / na, bst[:, 1] / nb_
+            sa = np.maximum(np.sqrt(np.maximum(st[:, 2] - na * ma * ma, 0.0) / (na - 1.0)), floor)
+            sb = np.maximum(np.sqrt(np.maximum(bst[:, 2] - nb_ * mb * mb, 0.0) / (nb_ - 1.0)), floor)
+            lw = self.lw_v
             za, zb = (lw - ma) / sa, (lw - mb) / sb
             r = -0.5 * za * za - np.log(sa) + 0.5 * zb * zb + np.log(sb)
         use = (na >= nmin) & (nb_ >= nmin) & np.isfinite(lw)
