@@ -292,20 +292,22 @@ def _kf_kernel(n: int):
             Pn = 0.5 * (Pn + Pn.T)
             nu = z - jnp.sum(H * dx)
             dxn = dx + K * nu
-            return (dxn, Pn, q), (dx, Pp, dxn, Pn, nu, S)
+            return (dxn, Pn, q), (dxn, Pn, nu, S)
 
         @jax.jit
-        def run(P0, q, H, z, R, dt):
-            _, out = jax.lax.scan(step, (jnp.zeros(n), P0, q), (H, z, R, dt), unroll=8)
+        def run(dx0, P0, q, H, z, R, dt):
+            _, out = jax.lax.scan(step, (dx0, P0, q), (H, z, R, dt), unroll=8)
             return out
 
         _KERNELS[key] = run
     return _KERNELS[key]
 
 
-def kalman_over(P0, qdiag, H, z, R, dt):
-    """``(dx_prior, P_prior, dx_post, P_post, innovation, S)`` per measurement (:func:`_kf_kernel`; rows padded to a
-    power-of-two bucket with measurements of infinite variance)."""
+def kalman_over(P0, qdiag, H, z, R, dt, dx0=None):
+    """``(dx_prior, P_prior, dx_post, P_post, innovation, S)`` per measurement, from ``(dx0, P0)`` (``dx0``
+    zeros by default) before the first (:func:`_kf_kernel`, which returns the posteriors only: the priors are the
+    previous posteriors plus ``Q dt``; rows padded to a power-of-two bucket with measurements of infinite
+    variance)."""
     from models.sensors.base import bucket_size
 
     m = z.shape[0]
@@ -316,8 +318,14 @@ def kalman_over(P0, qdiag, H, z, R, dt):
         z = np.concatenate([z, np.zeros(pad)])
         R = np.concatenate([R, np.full(pad, 1e300)])
         dt = np.concatenate([dt, np.zeros(pad)])
-    out = _kf_kernel(P0.shape[0])(P0, qdiag, H, z, R, dt)
-    return tuple(np.asarray(o)[:m] for o in out)
+    n = P0.shape[0]
+    dx0 = np.zeros(n) if dx0 is None else dx0
+    dx_post, P_post, nu, S = (np.asarray(o)[:m] for o in _kf_kernel(n)(dx0, P0, qdiag, H, z, R, dt))
+    dx_prior = np.concatenate([dx0[None], dx_post[:-1]])
+    P_prior = np.concatenate([P0[None], P_post[:-1]])
+    ii = np.arange(n)
+    P_prior[:, ii, ii] += qdiag[None, :] * dt[:m, None]
+    return dx_prior, P_prior, dx_post, P_post, nu, S
 
 
 def inv_spd(M: np.ndarray) -> np.ndarray:
@@ -354,6 +362,20 @@ def cholesky_lower(M: np.ndarray) -> np.ndarray:
             Lo[..., j + 1:, j] = (M[..., j + 1:, j] - np.einsum("...ik,...k->...i", Lo[..., j + 1:, :j],
                                                                   Lo[..., j, :j])) / Lo[..., j, j, None]
     return Lo
+
+
+class PriorCov:
+    """The per-pulse prior covariances ``Ps[m] + diag(q) dt`` (``m``, ``dt`` per pulse), gathered for the rows
+    asked for (``prior[rows]``) instead of built for every pulse."""
+
+    def __init__(self, Ps, m, dt, qdiag):
+        self.Ps, self.m, self.dt, self.q = Ps, m, dt, qdiag
+
+    def __getitem__(self, rows):
+        P = self.Ps[self.m[rows]]
+        ii = np.arange(P.shape[-1])
+        P[..., ii, ii] += self.q * self.dt[rows][..., None]
+        return P
 
 
 class SetPass:
@@ -637,9 +659,7 @@ class SetPass:
         Ps = np.concatenate([self.P0[None], res["P_post"]])
         ts = np.concatenate([[self.t_last], self.t[idx]])
         dt = self.t - ts[m + 1]
-        xp = xs[m + 1]
-        Pp = Ps[m + 1] + self.qdiag[None, :, None] * np.eye(self.n)[None] * np.abs(dt)[:, None, None]
-        return xp, Pp
+        return xs[m + 1], PriorCov(Ps, m + 1, np.abs(dt), self.qdiag)
 
     def _ukf_linearisation(self, idx, kb, xp, Pp):
         """filterpy's sigma points (Merwe weights) of each associated pulse's prior through the full
@@ -925,7 +945,7 @@ class _Run:
         empty = np.zeros(0, dtype=np.int64)
         wl = sp.width_ratio(ar, empty, np.zeros(N, dtype=bool))
         no_use = np.full(max(n_c, 1), N + 1, dtype=np.int64)
-        P_first = sp.P0[None] + sp.qdiag[None, :, None] * np.eye(sp.n)[None] * np.abs(sp.t - sp.t_last)[:, None, None]
+        P_first = PriorCov(sp.P0[None], np.zeros(N, dtype=np.int64), np.abs(sp.t - sp.t_last), sp.qdiag)
         valid, kb, cb, sb, _, _, lim = sp.decide(np.broadcast_to(sp.x0, (N, sp.n)), P_first, ncl_before, no_use,
                                                  ar, wl)
         first_clutter = ~valid
