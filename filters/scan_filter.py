@@ -294,10 +294,25 @@ def _kf_kernel(n: int):
             dxn = dx + K * nu
             return (dxn, Pn, q), (dxn, Pn, nu, S)
 
+        chunk = 8
+
         @jax.jit
-        def run(dx0, P0, q, H, z, R, dt):
-            _, out = jax.lax.scan(step, (dx0, P0, q), (H, z, R, dt), unroll=8)
-            return out
+        def run(dx0, P0, q, H, z, R, dt, m):
+            # chunks of 8 unrolled steps in a while loop that stops after the m real rows: the padded bucket
+            # fixes the compiled shape, not the work
+            size = H.shape[0]
+            nch = size // chunk
+            xs = (H.reshape(nch, chunk, n), z.reshape(nch, chunk), R.reshape(nch, chunk), dt.reshape(nch, chunk))
+            bufs = (jnp.zeros((nch, chunk, n)), jnp.zeros((nch, chunk, n, n)), jnp.zeros((nch, chunk)),
+                    jnp.zeros((nch, chunk)))
+
+            def body(state):
+                i, dx, P, b = state
+                (dx, P, _), o = jax.lax.scan(step, (dx, P, q), tuple(x[i] for x in xs), unroll=chunk)
+                return i + 1, dx, P, tuple(bb.at[i].set(oo) for bb, oo in zip(b, o))
+
+            _, _, _, b = jax.lax.while_loop(lambda st: st[0] < (m + chunk - 1) // chunk, body, (0, dx0, P0, bufs))
+            return tuple(bb.reshape((size,) + bb.shape[2:]) for bb in b)
 
         _KERNELS[key] = run
     return _KERNELS[key]
@@ -320,7 +335,7 @@ def kalman_over(P0, qdiag, H, z, R, dt, dx0=None):
         dt = np.concatenate([dt, np.zeros(pad)])
     n = P0.shape[0]
     dx0 = np.zeros(n) if dx0 is None else dx0
-    dx_post, P_post, nu, S = (np.asarray(o)[:m] for o in _kf_kernel(n)(dx0, P0, qdiag, H, z, R, dt))
+    dx_post, P_post, nu, S = (np.asarray(o)[:m] for o in _kf_kernel(n)(dx0, P0, qdiag, H, z, R, dt, m))
     dx_prior = np.concatenate([dx0[None], dx_post[:-1]])
     P_prior = np.concatenate([P0[None], P_post[:-1]])
     ii = np.arange(n)
@@ -471,38 +486,48 @@ class SetPass:
             self._sync_pairs()
 
     # ------------------------------------------------------------------
-    def decide(self, xp, Pp, ncl_before, first_win, limit, wl):
+    def decide(self, xp, Pp, ncl_before, first_win, limit, wl, start=0, prev=None):
         """The best gated candidate of every pulse under the priors ``(xp, Pp)`` (per pulse): window, gate,
-        score (with the width log-likelihood ratio ``wl``), transits used before (``first_win[cid] <
-        limit``), the clutter likelihood-ratio test with the clutter counts ``ncl_before`` and the
-        rarely-detected-source posterior test (:meth:`sq.Filter._associate`). Returns ``(valid, kb, cid,
-        score, y, S, nis_limit)``."""
+        score (with the width log-likelihood ratio ``wl``, per valid pair), transits used before
+        (``first_win[cid] < limit``), the clutter likelihood-ratio test with the clutter counts ``ncl_before``
+        and the rarely-detected-source posterior test (:meth:`sq.Filter._associate`). Returns ``(valid, kb,
+        cid, score, y, S, nis_limit)``. With ``prev`` (an earlier call's return) only the pulses from ``start``
+        on are decided, the earlier ones copied from ``prev``: the caller guarantees that their inputs (prior,
+        clutter count, width ratio, linearisation) are those of that call."""
         f, c = self.f, self.c
         s = f.settings
         N = self.N
-        ar = np.arange(N)
-        pr, J = self.pr, self.J_v
-        y = self.r_v + np.einsum("vn,vn->v", J, (xp - self.lin_x)[pr])
+        s0 = int(start) if prev is not None else 0
+        p0 = int(np.searchsorted(self.pr, s0)) if s0 else 0
+        ar = np.arange(s0, N)
+        n_rows = N - s0
+        pr, J = self.pr[p0:], self.J_v[p0:]
+        y = self.r_v[p0:] + np.einsum("vn,vn->v", J, xp[pr] - self.lin_x[pr])
         S = np.einsum("vj,vj->v", np.einsum("vi,vij->vj", J, Pp[pr]), J) + f.R
-        w = np.maximum(s.window_min_s, 6.0 * np.sqrt(S[self.k0p]))
+        V = S.size
+        if V:
+            w = np.maximum(s.window_min_s, 6.0 * np.sqrt(S[np.clip(self.k0p[s0:] - p0, 0, V - 1)]))
+        else:
+            w = np.full(n_rows, s.window_min_s)
         nis = y * y / S
-        ok = (np.abs(y) <= w[pr]) & (nis <= f.gate) & ~(first_win[self.cid_v] < limit[pr])
-        score = -0.5 * nis - 0.5 * np.log(S) + self.logp_v + wl
-        dense = np.full((N, self.K), -np.inf)
-        dense[pr, self.pk] = np.where(ok, np.maximum(score, -1e300), -np.inf)
+        ok = (np.abs(y) <= w[pr - s0]) & (nis <= f.gate) & ~(first_win[self.cid_v[p0:]] < limit[pr])
+        score = -0.5 * nis - 0.5 * np.log(S) + self.logp_v[p0:] + wl[p0:]
+        dense = np.full((n_rows, self.K), -np.inf)
+        dense[pr - s0, self.pk[p0:]] = np.where(ok, np.maximum(score, -1e300), -np.inf)
         kb = np.argmax(dense, axis=1)
         bp = self.pid[ar, kb]
         at = bp >= 0
-        bp = np.maximum(bp, 0)
-        has = at & ok[bp] if bp.size and ok.size else np.zeros(N, dtype=bool)
-        if ok.size:
+        if V:
+            bp = np.clip(bp - p0, 0, V - 1)
+            has = at & ok[bp]
             sb, Sb, nb, yb = score[bp], S[bp], nis[bp], y[bp]
         else:
-            sb, Sb, nb, yb = np.zeros(N), np.full(N, f.R), np.zeros(N), np.zeros(N)
-        nis_limit = np.full(N, f.gate)
+            has = np.zeros(n_rows, dtype=bool)
+            sb, Sb, nb, yb = np.zeros(n_rows), np.full(n_rows, f.R), np.zeros(n_rows), np.zeros(n_rows)
+        nis_limit = np.full(n_rows, f.gate)
         if s.clutter_test:
             test = Sb < 4.0 * f.R
-            rate = (ncl_before + 1.0) / np.maximum(self.t - f._t_first, 1.0)
+            rate = (ncl_before[s0:] + 1.0) / np.maximum(self.t[s0:] - f._t_first, 1.0)
             with np.errstate(invalid="ignore"):
                 rest = sb + 0.5 * nb - f._log_2pi - np.log(rate)
                 has &= ~(test & (rest - 0.5 * nb <= 0.0))
@@ -512,7 +537,10 @@ class SetPass:
                     p_d = np.exp(c["logp"][ar, kb])
                     q = rate * 2.0 * np.sqrt(np.maximum(nis_limit, 0.0) * Sb)
                     has &= ~(test & (p_d < 1.0) & (p_d < msp * (p_d + (1.0 - p_d) * q)))
-        return has, kb, c["cid"][ar, kb], sb, yb, Sb, nis_limit
+        out = (has, kb, c["cid"][ar, kb], sb, yb, Sb, nis_limit)
+        if s0:
+            out = tuple(np.concatenate([u[:s0], v]) for u, v in zip(prev, out))
+        return out
 
     def width_ratio(self, limit, W, first_clutter):
         """``log f_source(w) - log f_clutter(w)`` (:meth:`sq.Filter.width_log_ratio`) of every pulse's
@@ -616,29 +644,48 @@ class SetPass:
             win[i[order[first]]] = True
         return win
 
-    def filter(self, win, kb, ukf_priors=None):
-        """Priors and posteriors at each associated pulse (:func:`kalman_over`); innovations, ``S``; UKF NIS."""
+    def filter(self, win, kb, ukf_priors=None, prev=None, start=0):
+        """Priors and posteriors at each associated pulse (:func:`kalman_over`); innovations, ``S``; UKF NIS.
+        With ``prev`` (an earlier return) the updates before pulse ``start`` are copied from it and the
+        recursion continues from its posterior there: the caller guarantees that they are the same
+        associations with the same measurement rows (EKF)."""
         f = self.f
         n = self.n
-        idx = np.flatnonzero(win)
-        A = idx.size
-        x0, P0 = self.x0, self.P0
-        out = {"idx": idx}
+        idx_all = np.flatnonzero(win)
+        A = idx_all.size
+        out = {"idx": idx_all}
         if A == 0:
             out.update(x_post=np.zeros((0, n)), P_post=np.zeros((0, n, n)), x_prior=np.zeros((0, n)),
-                       P_prior=np.zeros((0, n, n)), y=np.zeros(0), S=np.zeros(0), ok=np.zeros(0, dtype=bool))
+                       P_prior=np.zeros((0, n, n)), y=np.zeros(0), S=np.zeros(0), ok=np.zeros(0, dtype=bool),
+                       dx_post=np.zeros((0, n)))
             return out
+        x0 = self.x0
+        a = 0
+        if prev is not None and start > 0 and ukf_priors is None:
+            a = min(int(np.searchsorted(idx_all, start)), prev["idx"].size)
+            if a and not np.array_equal(prev["idx"][:a], idx_all[:a]):
+                a = 0
+        if a:
+            P0, dx0, t_last = prev["P_post"][a - 1], prev["dx_post"][a - 1], self.t[idx_all[a - 1]]
+        else:
+            P0, dx0, t_last = self.P0, np.zeros(n), self.t_last
+        idx = idx_all[a:]
+        keys = ("x_post", "P_post", "x_prior", "P_prior", "y", "S", "ok", "dx_post")
+        if idx.size == 0:
+            out.update({k: prev[k][:a] for k in keys})
+            return out
+        m = idx.size
         tj = self.t[idx]
-        dt = np.diff(np.concatenate([[self.t_last], tj]))
-        H = self.J[idx, kb[idx]]                                           # (A, n): d residual / dx
+        dt = np.diff(np.concatenate([[t_last], tj]))
+        H = self.J[idx, kb[idx]]                                           # (m, n): d residual / dx
         # measurement (EKF): r0 + H (x - lin) = noise  ->  H dx = H (lin - x0) - r0, dx = x - x0
         z = np.einsum("an,an->a", H, self.lin_x[idx] - x0) - self.r[idx, kb[idx]]
-        Reff = np.full(A, f.R)
+        Reff = np.full(m, f.R)
         nis_u = None
         if ukf_priors is not None:
             H, z, Reff, y_u, S_u = self._ukf_linearisation(idx, kb, *ukf_priors)
             nis_u = y_u * y_u / S_u
-        dx_prior, P_prior, dx_post, P_post, nu, S_kf = kalman_over(P0, self.qdiag, H, z, Reff, np.abs(dt))
+        dx_prior, P_prior, dx_post, P_post, nu, S_kf = kalman_over(P0, self.qdiag, H, z, Reff, np.abs(dt), dx0)
         x_post = x0 + dx_post
         x_prior = x0 + dx_prior
         if ukf_priors is None:
@@ -646,8 +693,11 @@ class SetPass:
             y, S = -nu, S_kf
         else:
             y, S = y_u, S_u
-        out.update(x_post=x_post, P_post=P_post, x_prior=x_prior, P_prior=P_prior, y=y, S=S,
-                   ok=np.ones(A, dtype=bool) if nis_u is None else nis_u <= f.gate)
+        new = dict(x_post=x_post, P_post=P_post, x_prior=x_prior, P_prior=P_prior, y=y, S=S,
+                   ok=np.ones(m, dtype=bool) if nis_u is None else nis_u <= f.gate, dx_post=dx_post)
+        if a:
+            new = {k: np.concatenate([prev[k][:a], new[k]]) for k in keys}
+        out.update(new)
         return out
 
     def priors(self, res):
@@ -953,9 +1003,20 @@ class _Run:
         drop = np.zeros(N, dtype=bool)
         ukf_priors = None
         settled = False
+        # after the first round a pulse's decision can change only if an input of it changed: its prior (the
+        # updates before it), clutter count, width ratio or linearisation. Each round re-runs the recursion
+        # from the first update that differs from the previous round's and decides again from the first pulse
+        # with a changed input; before it both are the previous round's (EKF: the UKF's rows follow every prior)
+        prev_res = prev_in = prev_dec = prev_ncl = prev_wl = None
+        stale_first = N
         for it in range(ONE_PASS_ROUNDS + 8):
             w = win & ~drop
-            res = sp.filter(w, kb, ukf_priors)
+            start = 0
+            if prev_in is not None and not ukf:
+                nz = np.flatnonzero((w != prev_in[0]) | (w & (kb != prev_in[1])))
+                start = min(int(nz[0]) if nz.size else N, stale_first)
+            res = sp.filter(w, kb, ukf_priors, prev_res, start)
+            prev_res, prev_in = res, (w, kb)
             if ukf_priors is not None and not np.all(res["ok"]):
                 drop[res["idx"][~res["ok"]]] = True            # UKF NIS past the gate: no update
                 w = win & ~drop
@@ -966,6 +1027,7 @@ class _Run:
             if stale.size:
                 sp.lin_x[stale] = xp[stale]
                 sp.relinearise(stale)
+            stale_first = int(stale[0]) if stale.size else N
             if ukf:
                 ukf_priors = (xp, Pp)
             ncl_before = ncl0 + np.concatenate([[0], np.cumsum(~w)[:-1]])
@@ -975,7 +1037,19 @@ class _Run:
                 W = res["idx"]
                 sp.win_group = group[W, kb[W]]
                 wl = sp.width_ratio(ar, W, first_clutter)
-            v2, kb2, cb2, sb2, _, _, lim2 = sp.decide(xp, Pp, ncl_before, no_use, ar, wl)
+            ds = 0
+            if prev_dec is not None and not ukf:
+                ds = min(start, stale_first)
+                nz = np.flatnonzero(ncl_before != prev_ncl)
+                if nz.size:
+                    ds = min(ds, int(nz[0]))
+                if wl is not prev_wl:
+                    nz = np.flatnonzero(wl != prev_wl)
+                    if nz.size:
+                        ds = min(ds, int(sp.pr[nz[0]]))
+            dec = sp.decide(xp, Pp, ncl_before, no_use, ar, wl, ds, prev_dec)
+            prev_dec, prev_ncl, prev_wl = dec, ncl_before, wl
+            v2, kb2, cb2, sb2, _, _, lim2 = dec
             if not settled:
                 first_clutter = ~v2
                 win2 = sp.winners(v2, cb2, sb2)
