@@ -1320,12 +1320,24 @@ def _history(f) -> None:
         x = col["x_" + key]
         P = col["P_" + key]
         # T = identity but the chain block: only the chain rows and columns change
+        # (in place on the concatenated copy, rows then columns, ascending: each row or column added is still the
+        # original; then the symmetrisation 0.5 (Ps + Ps^T), which changes only the chain rows and columns)
+        Ps = P
         if nc:
             xs = shift(x, ic, 1)
-            Ps = shift(shift(P, ic, 1), ic, 2)
+            for i, ia in enumerate(ic):
+                for j in range(i + 1, len(ic)):
+                    Ps[:, ia, :] += coef[j - i][:, None] * Ps[:, ic[j], :]
+            for i, ia in enumerate(ic):
+                for j in range(i + 1, len(ic)):
+                    Ps[:, :, ia] += coef[j - i][:, None] * Ps[:, :, ic[j]]
+            cb = slice(ic[0], ic[-1] + 1) if ic == list(range(ic[0], ic[-1] + 1)) else ic
+            sym = 0.5 * (Ps[:, cb, :] + np.swapaxes(Ps[:, :, cb], 1, 2))
+            Ps[:, cb, :] = sym
+            Ps[:, :, cb] = np.swapaxes(sym, 1, 2)
         else:
-            xs, Ps = x.copy(), P.copy()
-        Ps = 0.5 * (Ps + np.transpose(Ps, (0, 2, 1)))
+            xs = x.copy()
+            Ps = 0.5 * (Ps + np.transpose(Ps, (0, 2, 1)))
         if key == "post":
             chain = shift(np.concatenate([x[:, ic], tails], axis=1), [0, 1, 2, 3], 1)
             chain[:, 0] %= 360.0
