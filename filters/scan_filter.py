@@ -433,8 +433,8 @@ class SetPass:
         if rows.size:
             r0, J0 = self._linearise_pairs(rows, k0[rows])
             self.r[rows, k0[rows]], self.J[rows, k0[rows]] = r0, J0
-            P = P0[None] + self.qdiag[None, :, None] * np.eye(self.n)[None] * np.abs(t[rows] - t_last)[:, None, None]
-            S0 = np.einsum("ai,aij,aj->a", J0, P, J0) + f.R
+            # J (P0 + diag(q) dt) J^T
+            S0 = np.sum((J0 @ P0) * J0, axis=1) + (J0 * J0) @ self.qdiag * np.abs(t[rows] - t_last) + f.R
             w0 = np.maximum(f.settings.window_min_s, 6.0 * np.sqrt(S0))
             reach = np.zeros(N)
             reach[rows] = 1.2 * w0 + 5.0 * np.sqrt(S0)
@@ -542,14 +542,17 @@ class SetPass:
             out = tuple(np.concatenate([u[:s0], v]) for u, v in zip(prev, out))
         return out
 
-    def width_ratio(self, limit, W, first_clutter):
+    def width_ratio(self, limit, W, first_clutter, start=0, prev=None):
         """``log f_source(w) - log f_clutter(w)`` (:meth:`sq.Filter.width_log_ratio`) of every pulse's
-        candidates, with the source models from the associations before pulse ``limit`` and the clutter
-        model from the pulses before it whose first association found nothing (``first_clutter``), each
-        on top of the filter's models from earlier sets; zeros without the width test."""
+        candidates (per valid pair), with the source models from the associations before pulse ``limit`` and
+        the clutter model from the pulses before it whose first association found nothing (``first_clutter``),
+        each on top of the filter's models from earlier sets; zeros without the width test. With ``prev`` (an
+        earlier return) the pairs of the pulses before ``start`` are copied from it (the caller guarantees
+        the same associations and first-association results before them)."""
         if self.lw is None:
             return np.zeros(self.pr.size)
-        g = self.group_v                                       # (V,) source * 3 + slit - 1 of the valid pairs
+        p0 = int(np.searchsorted(self.pr, start)) if prev is not None and start > 0 else 0
+        g = self.group_v[p0:]                                  # source * 3 + slit - 1 of the valid pairs
         big = self.N + 2
         ck = (W.tobytes(), self.win_group.tobytes(), first_clutter.tobytes())
         if self._wcache is None or self._wcache[0] != ck:
@@ -564,16 +567,16 @@ class SetPass:
             keys = keys[order]
             vals = np.stack([np.ones(order.size), lw_w[okw][order], lw_w[okw][order] ** 2], axis=1)
             cum = np.concatenate([np.zeros((1, 3)), np.cumsum(vals, axis=0)])
-            lo = np.searchsorted(keys, g * big, side="left")
+            lo = np.searchsorted(keys, self.group_v * big, side="left")
             fin = np.isfinite(self.lw)
             lwc = np.where(first_clutter & fin, self.lw, 0.0)
             cnt = (first_clutter & fin).astype(float)
             cc = np.concatenate([np.zeros((1, 3)), np.cumsum(np.stack([cnt, lwc, lwc * lwc], axis=1), axis=0)])
-            self._wcache = (ck, base[g] - cum[lo], keys, cum, cc)
+            self._wcache = (ck, base[self.group_v] - cum[lo], keys, cum, cc)     # all pairs (outlives start)
         _, base_lo, keys, cum, cc = self._wcache
-        lim_v = limit[self.pr]
+        lim_v = limit[self.pr[p0:]]
         hi = np.searchsorted(keys, g * big + lim_v, side="left")
-        st = base_lo + cum[hi]                                 # (V, 3)
+        st = base_lo[p0:] + cum[hi]                            # (V, 3)
         # clutter model: cumulative over the pulses before
         b0 = self.wnoise
         bst = np.array([b0[0], b0[0] * b0[1], b0[2] + b0[0] * b0[1] ** 2]) + cc[np.minimum(lim_v, self.N)]
@@ -584,11 +587,12 @@ class SetPass:
             ma, mb = st[:, 1] / na, bst[:, 1] / nb_
             sa = np.maximum(np.sqrt(np.maximum(st[:, 2] - na * ma * ma, 0.0) / (na - 1.0)), floor)
             sb = np.maximum(np.sqrt(np.maximum(bst[:, 2] - nb_ * mb * mb, 0.0) / (nb_ - 1.0)), floor)
-            lw = self.lw_v
+            lw = self.lw_v[p0:]
             za, zb = (lw - ma) / sa, (lw - mb) / sb
             r = -0.5 * za * za - np.log(sa) + 0.5 * zb * zb + np.log(sb)
         use = (na >= nmin) & (nb_ >= nmin) & np.isfinite(lw)
-        return np.where(use, r, 0.0)
+        out = np.where(use, r, 0.0)
+        return np.concatenate([prev[:p0], out]) if p0 else out
 
     def associate(self, W, res, deadline, ncl_before, n_c, first_clutter):
         """Associations of every pulse given the previous iteration's winners ``W`` (their filter output
@@ -1007,7 +1011,7 @@ class _Run:
         # updates before it), clutter count, width ratio or linearisation. Each round re-runs the recursion
         # from the first update that differs from the previous round's and decides again from the first pulse
         # with a changed input; before it both are the previous round's (EKF: the UKF's rows follow every prior)
-        prev_res = prev_in = prev_dec = prev_ncl = prev_wl = None
+        prev_res = prev_in = prev_dec = prev_ncl = prev_wl = wl_in = None
         stale_first = N
         for it in range(ONE_PASS_ROUNDS + 8):
             w = win & ~drop
@@ -1036,7 +1040,12 @@ class _Run:
                 # changed associations leave them as they are)
                 W = res["idx"]
                 sp.win_group = group[W, kb[W]]
-                wl = sp.width_ratio(ar, W, first_clutter)
+                ws = 0
+                if wl_in is not None:
+                    nz = np.flatnonzero((w != wl_in[0]) | (w & (kb != wl_in[1])) | (first_clutter != wl_in[2]))
+                    ws = int(nz[0]) if nz.size else N
+                wl = sp.width_ratio(ar, W, first_clutter, ws, None if wl_in is None else wl)
+                wl_in = (w, kb, first_clutter)
             ds = 0
             if prev_dec is not None and not ukf:
                 ds = min(start, stale_first)
