@@ -1199,13 +1199,13 @@ class _Run:
             counts = n0 + np.arange(1, step_of.size + 1)
             cs = np.concatenate([[0.0], np.cumsum(allnis)])
             sel = np.flatnonzero((counts >= W) & (counts % 10 == 0))
-            for j in sel:
-                e = off + j + 1
-                m = (cs[e] - cs[e - W]) / W
-                if not (tr.nis_lo <= m <= tr.nis_hi):
-                    first.append((int(step_of[j]), f"windowed NIS {m:.2f} outside [{tr.nis_lo:.2f}, "
-                                                   f"{tr.nis_hi:.2f}] over {W} updates"))
-                    break
+            e = off + sel + 1
+            ms = (cs[e] - cs[e - W]) / W
+            bad = np.flatnonzero(~((tr.nis_lo <= ms) & (ms <= tr.nis_hi)))
+            if bad.size:
+                j, m = sel[bad[0]], float(ms[bad[0]])
+                first.append((int(step_of[j]), f"windowed NIS {m:.2f} outside [{tr.nis_lo:.2f}, "
+                                               f"{tr.nis_hi:.2f}] over {W} updates"))
         # starvation: steps without an update
         period = 360.0 / f.spin_rate_deg_s
         last0 = float(_scan_column(f, "t")[-1]) if len(f.updates) else tr.segments[-1].start_t
