@@ -31,7 +31,11 @@ one pulse at a time:
    (:meth:`SetPass.decide`: window, gate, score with the detection prior and the width models accumulated
    over the set's associations before each pulse, clutter likelihood-ratio and rare-source tests, one pulse
    per transit -- the best score); changed decisions are adopted and the recursion re-run until at most
-   :data:`ONE_PASS_SETTLED` of the decisions still change (1-3 rounds after acquisition). Last, every update
+   :data:`ONE_PASS_SETTLED` of the decisions still change (1-3 rounds after acquisition). A pulse's decision
+   depends only on its prior (the updates before it), clutter count, width ratio and linearisation, so each
+   round after the first re-runs the recursion (EKF) from the first update that changed and decides again
+   from the first pulse with a changed input, copying the rest (bitwise the same as a full round); the
+   decisions, width ratios and priors are computed on the valid (pulse, candidate) pairs only. Last, every update
    is checked under its final prior and dropped (the recursion re-run without it) if its decision no longer
    holds: no pulse that fails the gate, the window or the clutter test under its actual prior updates the
    state. Not bit-identical to the per-pulse filter (which holds an association until its gate closes and
@@ -388,8 +392,8 @@ class PriorCov:
 
     def __getitem__(self, rows):
         P = self.Ps[self.m[rows]]
-        ii = np.arange(P.shape[-1])
-        P[..., ii, ii] += self.q * self.dt[rows][..., None]
+        n = P.shape[-1]
+        P.reshape(P.shape[:-2] + (n * n,))[..., ::n + 1] += self.q * self.dt[rows][..., None]   # the diagonal (a view)
         return P
 
 
