@@ -939,7 +939,8 @@ class _Run:
                 end = max(end, 1)
                 self.restarts = getattr(self, "restarts", 0) + 1
             keep_w = res["idx"] < end
-            part = {k: (v[keep_w] if isinstance(v, np.ndarray) and v.shape[:1] == res["idx"].shape else v)
+            all_w = bool(keep_w.all())
+            part = {k: (v[keep_w] if not all_w and isinstance(v, np.ndarray) and v.shape[:1] == res["idx"].shape else v)
                     for k, v in res.items()}
             part["idx"] = part["idx"] + s0
             part["kb"] = kb[res["idx"][keep_w]]
@@ -955,7 +956,7 @@ class _Run:
             if keep_w.any():
                 x, P, t_last = part["x_post"][-1], part["P_post"][-1], float(sp.t[res["idx"][keep_w][-1]])
             s0 += end
-        cat = lambda k: np.concatenate([q_[k] for q_ in parts])  # noqa: E731
+        cat = lambda k: parts[0][k] if len(parts) == 1 else np.concatenate([q_[k] for q_ in parts])  # noqa: E731
         idx_w = cat("idx")
         kbw = cat("kb")
         out = {"t": tp_all[idx_w], "row": idx[idx_w], "cid": cid[idx_w, kbw], "y": cat("y"), "S": cat("S"),
@@ -964,7 +965,7 @@ class _Run:
         step_of = idx_w                                  # the pulse of each update
         cut, reason = self._divergence(f, step_of, out, tp_all, tpred, N)
         keep = np.arange(idx_w.size) if cut is None else np.flatnonzero(step_of <= cut)
-        self._commit(f, {k: v[keep] for k, v in out.items()}, set_id, t_ref, src, slit, tpred)
+        self._commit(f, out if cut is None else {k: v[keep] for k, v in out.items()}, set_id, t_ref, src, slit, tpred)
         if cut is None:
             f._wstat[...] = wstat
             f._wnoise[...] = wnoise
