@@ -322,11 +322,11 @@ def _kf_kernel(n: int):
     return _KERNELS[key]
 
 
-def kalman_over(P0, qdiag, H, z, R, dt, dx0=None):
+def kalman_over(P0, qdiag, H, z, R, dt, dx0=None, priors=True):
     """``(dx_prior, P_prior, dx_post, P_post, innovation, S)`` per measurement, from ``(dx0, P0)`` (``dx0``
     zeros by default) before the first (:func:`_kf_kernel`, which returns the posteriors only: the priors are the
-    previous posteriors plus ``Q dt``; rows padded to a power-of-two bucket with measurements of infinite
-    variance)."""
+    previous posteriors plus ``Q dt``, :func:`priors_of`; ``None`` with ``priors=False``; rows padded to a
+    power-of-two bucket with measurements of infinite variance)."""
     from models.sensors.base import bucket_size
 
     m = z.shape[0]
@@ -340,11 +340,20 @@ def kalman_over(P0, qdiag, H, z, R, dt, dx0=None):
     n = P0.shape[0]
     dx0 = np.zeros(n) if dx0 is None else dx0
     dx_post, P_post, nu, S = (np.asarray(o)[:m] for o in _kf_kernel(n)(dx0, P0, qdiag, H, z, R, dt, m))
-    dx_prior = np.concatenate([dx0[None], dx_post[:-1]])
-    P_prior = np.concatenate([P0[None], P_post[:-1]])
-    ii = np.arange(n)
-    P_prior[:, ii, ii] += qdiag[None, :] * dt[:m, None]
+    if not priors:
+        return None, None, dx_post, P_post, nu, S
+    dx_prior, P_prior = priors_of(dx0, P0, dx_post, P_post, qdiag, dt[:m])
     return dx_prior, P_prior, dx_post, P_post, nu, S
+
+
+def priors_of(x0, P0, x_post, P_post, qdiag, dt):
+    """The priors of a Kalman recursion from its posteriors: ``(x0, P0)`` before the first measurement, the
+    previous posterior after it, each plus ``diag(q) dt`` (``dt`` per measurement)."""
+    x_prior = np.concatenate([x0[None], x_post[:-1]])
+    P_prior = np.concatenate([P0[None], P_post[:-1]])
+    n = P0.shape[0]
+    P_prior.reshape(-1, n * n)[:, ::n + 1] += qdiag[None, :] * dt[:, None]    # the diagonal (a view)
+    return x_prior, P_prior
 
 
 def inv_spd(M: np.ndarray) -> np.ndarray:
@@ -678,7 +687,7 @@ class SetPass:
         else:
             P0, dx0, t_last = self.P0, np.zeros(n), self.t_last
         idx = idx_all[a:]
-        keys = ("x_post", "P_post", "x_prior", "P_prior", "y", "S", "ok", "dx_post")
+        keys = ("x_post", "P_post", "y", "S", "ok", "dx_post")
         if idx.size == 0:
             out.update({k: prev[k][:a] for k in keys})
             return out
@@ -693,20 +702,31 @@ class SetPass:
         if ukf_priors is not None:
             H, z, Reff, y_u, S_u = self._ukf_linearisation(idx, kb, *ukf_priors)
             nis_u = y_u * y_u / S_u
-        dx_prior, P_prior, dx_post, P_post, nu, S_kf = kalman_over(P0, self.qdiag, H, z, Reff, np.abs(dt), dx0)
+        _, _, dx_post, P_post, nu, S_kf = kalman_over(P0, self.qdiag, H, z, Reff, np.abs(dt), dx0, priors=False)
         x_post = x0 + dx_post
-        x_prior = x0 + dx_prior
         if ukf_priors is None:
             # the innovation of z = H dx + v is -(r + H (x_prior - lin)): the pulse time minus the prediction
             y, S = -nu, S_kf
         else:
             y, S = y_u, S_u
-        new = dict(x_post=x_post, P_post=P_post, x_prior=x_prior, P_prior=P_prior, y=y, S=S,
+        new = dict(x_post=x_post, P_post=P_post, y=y, S=S,
                    ok=np.ones(m, dtype=bool) if nis_u is None else nis_u <= f.gate, dx_post=dx_post)
         if a:
             new = {k: np.concatenate([prev[k][:a], new[k]]) for k in keys}
         out.update(new)
         return out
+
+    def with_priors(self, res):
+        """``res`` (a :meth:`filter` return) with the priors at its updates, ``x_prior`` and ``P_prior``
+        (:func:`priors_of`; computed once for the final associations, not every round)."""
+        idx = res["idx"]
+        if idx.size == 0:
+            res.setdefault("x_prior", np.zeros((0, self.n)))
+            res.setdefault("P_prior", np.zeros((0, self.n, self.n)))
+            return res
+        dt = np.abs(np.diff(np.concatenate([[self.t_last], self.t[idx]])))
+        res["x_prior"], res["P_prior"] = priors_of(self.x0, self.P0, res["x_post"], res["P_post"], self.qdiag, dt)
+        return res
 
     def priors(self, res):
         """The per-pulse filter's prior at every pulse: the posterior of the last associated pulse before
@@ -1092,6 +1112,7 @@ class _Run:
         res["group"] = group[W, kb[W]]
         res["nis_limit"] = lim[W]
         self.dropped = getattr(self, "dropped", 0) + int(np.sum(win & ~w))
+        sp.with_priors(res)
         return res, w, kb, first_clutter | (win & ~w), True, N
 
     @staticmethod
@@ -1153,6 +1174,7 @@ class _Run:
                 sp.lin_x[stale] = xp[stale]
                 sp.relinearise(stale)
             prev = key
+        sp.with_priors(res)
         return res, win, kb, first_clutter, settled, p_stable
 
     def _commit(self, f, out, set_id, t_ref, src, slit, tpred):
@@ -1335,7 +1357,10 @@ def _history(f) -> None:
         P = col["P_" + key]
         # T = identity but the chain block: only the chain rows and columns change
         # (in place on the concatenated copy, rows then columns, ascending: each row or column added is still the
-        # original; then the symmetrisation 0.5 (Ps + Ps^T), which changes only the chain rows and columns)
+        # original; then the symmetrisation 0.5 (Ps + Ps^T), which changes only the chain rows and columns, and
+        # of those only the chain-chain block when P is exactly symmetric (the engine's are: the Kalman kernel
+        # symmetrises each posterior): a chain row's other entries are then the same sums in the same order as
+        # the chain column's. The first n0 (not the engine's) are symmetrised in full.)
         Ps = P
         if nc:
             xs = shift(x, ic, 1)
@@ -1346,9 +1371,18 @@ def _history(f) -> None:
                 for j in range(i + 1, len(ic)):
                     Ps[:, :, ia] += coef[j - i][:, None] * Ps[:, :, ic[j]]
             cb = slice(ic[0], ic[-1] + 1) if ic == list(range(ic[0], ic[-1] + 1)) else ic
-            sym = 0.5 * (Ps[:, cb, :] + np.swapaxes(Ps[:, :, cb], 1, 2))
-            Ps[:, cb, :] = sym
-            Ps[:, :, cb] = np.swapaxes(sym, 1, 2)
+            head = Ps[:n0]
+            sym = 0.5 * (head[:, cb, :] + np.swapaxes(head[:, :, cb], 1, 2))
+            head[:, cb, :] = sym
+            head[:, :, cb] = np.swapaxes(sym, 1, 2)
+            tail_ = Ps[n0:]
+            if isinstance(cb, slice):
+                blk = tail_[:, cb, cb]
+                blk[...] = 0.5 * (blk + np.swapaxes(blk, 1, 2))
+            else:
+                ix = np.ix_(np.arange(K - n0), cb, cb)
+                blk = tail_[ix]
+                tail_[ix] = 0.5 * (blk + np.swapaxes(blk, 1, 2))
         else:
             xs = x.copy()
             Ps = 0.5 * (Ps + np.transpose(Ps, (0, 2, 1)))
