@@ -516,7 +516,11 @@ class SetPass:
         n_rows = N - s0
         pr, J = self.pr[p0:], self.J_v[p0:]
         y = self.r_v[p0:] + np.einsum("vn,vn->v", J, xp[pr] - self.lin_x[pr])
-        S = np.einsum("vj,vj->v", np.einsum("vi,vij->vj", J, Pp[pr]), J) + f.R
+        if isinstance(Pp, PriorCov) and Pp.Ps.shape[0] == 1:
+            # one covariance for every pulse (the set's first state): J P0 J^T + (J * J) q dt, no per-pair gather
+            S = np.sum((J @ Pp.Ps[0]) * J, axis=1) + (J * J) @ Pp.q * Pp.dt[pr] + f.R
+        else:
+            S = np.einsum("vj,vj->v", np.einsum("vi,vij->vj", J, Pp[pr]), J) + f.R
         V = S.size
         if V:
             w = np.maximum(s.window_min_s, 6.0 * np.sqrt(S[np.clip(self.k0p[s0:] - p0, 0, V - 1)]))
@@ -824,11 +828,48 @@ def _lazy(name):
     return method
 
 
+class LazyRows(list):
+    """A list of per-update arrays (the filter's raw history: ``x_prior[k]``, ``P_prior[k]``, ...) whose entries
+    from the engine's per-set stacks are split into rows the first time they are read (``len`` does not need
+    them; :func:`_history` reads the stacks): an ordinary list afterwards."""
+
+    _pending = ()
+    _n_pending = 0
+
+    def add(self, stack):
+        if not isinstance(self._pending, list):
+            self._pending = []
+        self._pending.append(stack)
+        self._n_pending += len(stack)
+
+    def _fill(self):
+        if not self._pending:
+            return
+        pending, self._pending, self._n_pending = self._pending, [], 0
+        for stack in pending:
+            list.extend(self, list(stack))
+
+    def __len__(self):
+        return list.__len__(self) + self._n_pending
+
+    def __bool__(self):
+        return len(self) > 0
+
+
+def _head(rows, n0):
+    """The first ``n0`` entries of a raw-history list, without splitting a :class:`LazyRows`' pending stacks."""
+    if isinstance(rows, LazyRows) and list.__len__(rows) >= n0:
+        return list.__getitem__(rows, slice(0, n0))
+    return rows[:n0]
+
+
 for _name in ("__getitem__", "__iter__", "__reversed__", "__contains__", "__eq__", "__ne__", "__repr__", "__add__",
               "__mul__", "__iadd__", "__setitem__", "__delitem__", "append", "extend", "insert", "pop", "remove",
               "index", "count", "copy", "sort", "reverse", "clear", "__reduce_ex__"):
     setattr(LazyUpdates, _name, _lazy(_name))
+    setattr(LazyRows, _name, _lazy(_name))
 LazyUpdates.__hash__ = None
+LazyRows.__hash__ = None
 
 
 # ------------------------------------------------------------------ driver
@@ -1189,7 +1230,9 @@ class _Run:
         raw["t"].extend(ts.tolist())
         raw["t_ref"].extend([t_ref] * m)
         for key in ("x_prior", "P_prior", "x_post", "P_post"):
-            raw[key].extend(list(out[key]))
+            if not isinstance(raw[key], LazyRows):
+                raw[key] = LazyRows(raw[key])
+            raw[key].add(out[key])
         raw["tail"].extend([f.tail] * m)
         parts = f.__dict__.setdefault("_scan_parts", [])
         parts.append({"t": ts, "t_ref": np.full(m, t_ref), "x_prior": out["x_prior"], "P_prior": out["P_prior"],
@@ -1330,7 +1373,7 @@ def _history(f) -> None:
     if n0 < 1:
         return
     L = f.layout
-    col = {k: np.concatenate([np.asarray(raw[k][:n0], dtype=float).reshape((n0,) + np.shape(p0[k])[1:])]
+    col = {k: np.concatenate([np.asarray(_head(raw[k], n0), dtype=float).reshape((n0,) + np.shape(p0[k])[1:])]
                              + [p[k] for p in parts]) for p0 in parts[:1]
            for k in ("t", "t_ref", "x_prior", "P_prior", "x_post", "P_post", "tail")}
     t = col["t"]
