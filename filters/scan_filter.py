@@ -50,7 +50,8 @@ one pulse at a time:
    starvation, association rate); the set is cut at the first failing pulse, the segment closed and the
    tracker's acquisition restarts on the rest of the set.
 
-The history (priors and posteriors per update, converted from the engine's arrays), ``Update`` records (NIS
+The history (priors and posteriors per update, converted from the engine's arrays; the filter's raw per-update
+lists hold the per-set stacks until read, :class:`LazyRows`), ``Update`` records (NIS
 and its acceptance region; created in bulk when first read, :class:`LazyUpdates`), width models, clutter count
 and the final state land in an ordinary :class:`~filters.sequential.Filter`, so
 :func:`filters.sequential.result_of` (RTS smoother, consistency block) works unchanged. Settings the engine
