@@ -427,6 +427,9 @@ def load_bright_stars(magnitude_limit: float = 4.0, source=None) -> StarCatalog:
     path = source_path(source)
     key = _source_key(path)
     cache = _cache_file(path)
+    memo = _MEMO.get((limit, str(path), str(cache)))
+    if memo is not None and memo[0] == key and cache.exists():
+        return memo[1]          # same source (path, size, mtime) and cache: the catalogue this process built
     raw = _read_cache(cache, key, limit)
     if raw is None:
         depth = max(limit, CACHE_DEPTH_MAG)
@@ -441,7 +444,7 @@ def load_bright_stars(magnitude_limit: float = 4.0, source=None) -> StarCatalog:
     v_mag = v_from_hp(raw["hp_mag"], b_v_or_zero)
     order = np.argsort(v_mag, kind="stable")
     order = order[v_mag[order] <= limit]
-    return StarCatalog(
+    stars = StarCatalog(
         hip=raw["hip"][order].astype(np.int64),
         ra_deg=np.degrees(raw["ra_rad"][order]),
         dec_deg=np.degrees(raw["dec_rad"][order]),
@@ -453,6 +456,16 @@ def load_bright_stars(magnitude_limit: float = 4.0, source=None) -> StarCatalog:
         v_mag=v_mag[order],
         instrument_mag=instrument_magnitude(v_mag[order], b_v_or_zero[order]),
     )
+    for name in ("hip", "ra_deg", "dec_deg", "pm_ra_mas_yr", "pm_dec_mas_yr", "parallax_mas", "hp_mag", "b_v",
+                 "v_mag", "instrument_mag"):
+        getattr(stars, name).setflags(write=False)    # shared between callers: read-only
+    _MEMO[(limit, str(path), str(cache))] = (key, stars)
+    return stars
+
+
+# catalogues built in this process, by (limit, source path, cache file): a filter restarting (re-identification,
+# one tape after another in a live session) does not re-read the cache file
+_MEMO: dict = {}
 
 
 # --------------------------------------------------------------------------
