@@ -64,16 +64,9 @@ def bench_orbit_filter():
 
     # filter with stars, attitude estimated from perturbed per-set priors
     obs = OF.transits_from_simulation(sim, stars, attitude="true", moon_sigma_us=5.0, moon_t=moon_t)
-    given = {}
-    for k, p in sim.attitude_true.items():
-        r = np.flatnonzero(obs.set_key == k)
-        t_ref = float(obs.t[r[0]]) if r.size else 0.0
-        q = dict(p)
-        for name, s in ATT_SIGMA.items():
-            q[name] = p[name] + s * rng.standard_normal()
-        q["s0_deg"] -= (q["sdot_deg_s"] - p["sdot_deg_s"]) * t_ref
-        given[k] = q
-    obs.set_attitude = given
+    from tests.test_orbit_filter import _given_attitude     # the same draws as the test's (ATT_SIGMA)
+
+    obs.set_attitude = _given_attitude(sim, obs, rng)
     t0 = time.perf_counter()
     for it in (1, 2):
         t0 = time.perf_counter()
