@@ -21,7 +21,6 @@ import numpy as np
 
 PERTURB = np.array([30.0, -20.0, 15.0, 1e-3, -2e-3, 1e-3])
 P0 = np.diag([30.0 ** 2] * 3 + [2e-3 ** 2] * 3)
-ATT_SIGMA = {"xi1_deg": 0.02, "xi2_deg": 0.02, "s0_deg": 0.05, "sdot_deg_s": 1e-3}
 
 
 def _rsw_worst(rsw):
@@ -64,7 +63,7 @@ def bench_orbit_filter():
 
     # filter with stars, attitude estimated from perturbed per-set priors
     obs = OF.transits_from_simulation(sim, stars, attitude="true", moon_sigma_us=5.0, moon_t=moon_t)
-    from tests.test_orbit_filter import _given_attitude     # the same draws as the test's (ATT_SIGMA)
+    from tests.test_orbit_filter import _given_attitude     # the same draws as the test (its ATT_SIGMA)
 
     obs.set_attitude = _given_attitude(sim, obs, rng)
     t0 = time.perf_counter()
