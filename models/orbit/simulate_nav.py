@@ -147,6 +147,15 @@ def day_attitude(date, s0_deg, slit=None):
     return p
 
 
+def perturbed_attitude(params: dict, attitude_sigma, rng) -> dict:
+    """The attitude handed to the estimator: ``params`` with Gaussian errors of ``attitude_sigma``
+    (``{name: sigma}``, or None for none) drawn in its order."""
+    given = dict(params)
+    for k, s in (attitude_sigma or {}).items():
+        given[k] = params[k] + s * rng.standard_normal()
+    return given
+
+
 def simulate_moon_navigation(scenario: NavScenario, seed: int, step_s=None) -> NavSimulation:
     """Moon egress sightings on a propagated orbit over the scenario's windows."""
     from models.jaxconfig import jnp
@@ -191,10 +200,7 @@ def simulate_moon_navigation(scenario: NavScenario, seed: int, step_s=None) -> N
             set_key += 1
             params = day_attitude(date, rng.uniform(0.0, 360.0), scenario.slit)
             att_true[set_key] = params
-            given = dict(params)
-            for k, s in (scenario.attitude_sigma or {}).items():
-                given[k] = params[k] + s * rng.standard_normal()
-            att_given[set_key] = given
+            att_given[set_key] = perturbed_attitude(params, scenario.attitude_sigma, rng)
             mid = 0.5 * (t0 + t1)
             tau_mid = float(tdb_seconds_after(epoch, time_from_utc(tape_epoch, mid)))
             x_mid = np.asarray(interpolate_state(traj, tau_mid))

@@ -239,7 +239,7 @@ def simulate_probe_navigation(scenario: ProbeScenario, seed: int) -> ProbeSimula
     from models.jaxconfig import jnp
     from models.orbit import measurements as M
     from models.orbit.integrate import interpolate_state, propagate_orbit
-    from models.orbit.simulate_nav import tdb_seconds_after
+    from models.orbit.simulate_nav import perturbed_attitude, tdb_seconds_after
     from models.sensors.slit_scanner import SlitScanner
     from models.timescales import time_from_utc
 
@@ -276,10 +276,7 @@ def simulate_probe_navigation(scenario: ProbeScenario, seed: int) -> ProbeSimula
                           s0_deg=float(rng.uniform(0.0, 360.0)), sdot_deg_s=float(scenario.attitude["sdot_deg_s"]),
                           sddot_deg_s2=0.0, sdddot_deg_s3=0.0, **scenario.slit)
             att_true[set_key] = params
-            given = dict(params)
-            for k, s in (scenario.attitude_sigma or {}).items():
-                given[k] = params[k] + s * rng.standard_normal()
-            att_given[set_key] = given
+            att_given[set_key] = perturbed_attitude(params, scenario.attitude_sigma, rng)
             mid = 0.5 * (t0 + t1)
             tau_mid = float(tdb_seconds_after(epoch, time_from_utc(epoch_iso, mid)))
             d = np.asarray(interpolate_state(traj_p, tau_mid))[:3] - np.asarray(interpolate_state(traj, tau_mid))[:3]
