@@ -41,19 +41,13 @@ def register(subparsers) -> None:
 
 
 def cmd_export(args) -> int:
-    import json
     from pathlib import Path
 
     from filters import export
-    from filters.errors import InputError
+    from filters.errors import InputError, read_json
 
     path = Path(args.input)
-    try:
-        doc = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise InputError(path, None, "no such file") from None
-    except json.JSONDecodeError as exc:
-        raise InputError(path, exc.lineno, f"not valid JSON: {exc.msg}") from None
+    doc = read_json(path)
     fmt = doc.get("format") if isinstance(doc, dict) else None
     written = []
     if fmt == "spintrack-solution/1":

@@ -95,14 +95,9 @@ def register(subparsers) -> None:
 
 
 def _read_json(path):
-    from filters.errors import InputError
+    from filters.errors import read_json
 
-    try:
-        return json.loads(open(path, encoding="utf-8").read())
-    except FileNotFoundError:
-        raise InputError(path, None, "no such file") from None
-    except json.JSONDecodeError as exc:
-        raise InputError(path, exc.lineno, f"not valid JSON: {exc.msg}") from None
+    return read_json(path)
 
 
 NAV_CONFIG = """# The instrument of `spintrack simulate-nav --stars` (models/orbit/simulate_nav.py):

@@ -94,18 +94,11 @@ def read_labels(path, n_rows: int):
 
 def read_truth_labels(path, n_rows: int):
     """``(sources, slits)`` from a ``spintrack-truth/1`` document's ``rows``."""
-    import json
-
     import numpy as np
 
-    from filters.errors import InputError
+    from filters.errors import InputError, read_json
 
-    try:
-        doc = json.loads(open(path, encoding="utf-8").read())
-    except FileNotFoundError:
-        raise InputError(path, None, "no such file") from None
-    except json.JSONDecodeError as exc:
-        raise InputError(path, exc.lineno, f"not valid JSON: {exc.msg}") from None
+    doc = read_json(path)
     if not isinstance(doc, dict) or doc.get("format") != "spintrack-truth/1" or not isinstance(doc.get("rows"), list):
         raise InputError(path, None, "not a spintrack-truth/1 document with rows")
     rows = doc["rows"]

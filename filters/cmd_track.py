@@ -108,12 +108,9 @@ def cmd_track(args) -> int:
 
     truth = None
     if args.truth:
-        try:
-            truth = json.loads(open(args.truth, encoding="utf-8").read())
-        except FileNotFoundError:
-            raise InputError(args.truth, None, "no such file") from None
-        except json.JSONDecodeError as exc:
-            raise InputError(args.truth, exc.lineno, f"not valid JSON: {exc.msg}") from None
+        from filters.errors import read_json
+
+        truth = read_json(args.truth)
         if truth.get("format") != "spintrack-truth/1":
             raise InputError(args.truth, None, "not a spintrack-truth/1 document")
 

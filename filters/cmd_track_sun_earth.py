@@ -115,14 +115,9 @@ def rows_of(data):
 
 
 def _read_truth(path):
-    from filters.errors import InputError
+    from filters.errors import InputError, read_json
 
-    try:
-        truth = json.loads(open(path, encoding="utf-8").read())
-    except FileNotFoundError:
-        raise InputError(path, None, "no such file") from None
-    except json.JSONDecodeError as exc:
-        raise InputError(path, exc.lineno, f"not valid JSON: {exc.msg}") from None
+    truth = read_json(path)
     if truth.get("format") != "spintrack-truth/1":
         raise InputError(path, None, "not a spintrack-truth/1 document")
     return truth

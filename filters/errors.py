@@ -17,3 +17,19 @@ class InputError(Exception):
         self.reason = reason
         where = f"{self.path}:{line}" if line is not None else self.path
         super().__init__(f"{where}: {reason}")
+
+
+def read_json(path):
+    """The JSON document in ``path``; a missing file or invalid JSON is an :class:`InputError`
+    naming the file (and the line of a syntax error)."""
+    import json
+
+    try:
+        with open(path, encoding="utf-8") as fh:
+            return json.loads(fh.read())
+    except FileNotFoundError:
+        raise InputError(path, None, "no such file") from None
+    except UnicodeDecodeError as exc:
+        raise InputError(path, None, f"not UTF-8 text: {exc}") from None
+    except json.JSONDecodeError as exc:
+        raise InputError(path, exc.lineno, f"not valid JSON: {exc.msg}") from None

@@ -35,7 +35,7 @@ from typing import Mapping
 
 import numpy as np
 
-from filters.errors import InputError
+from filters.errors import InputError, read_json
 
 SOLUTION_FORMAT = "spintrack-solution/1"
 PARAMETER_KEYS = ("xi1_deg", "xi2_deg", "ra_deg", "dec_deg", "s0_deg", "sdot_deg_s", "sddot_deg_s2",
@@ -159,12 +159,4 @@ def write_solution(path, doc) -> None:
 def read_solution(path) -> dict:
     """Read and validate a solution file."""
     path = Path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(path, None, "no such file") from None
-    try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise InputError(path, exc.lineno, f"not valid JSON: {exc.msg}") from None
-    return validate(doc, path)
+    return validate(read_json(path), path)
