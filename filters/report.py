@@ -708,9 +708,13 @@ def summary_markdown(inp: ReportInputs, figures: dict, stats: dict) -> str:
         verdicts.append(f"- batch variance factor {doc['variance_factor']:.3f} (1 when the a-priori sigma "
                         f"{doc.get('transit_sigma_us')} us is right).")
     if cons.get("nis_mean") is not None:
-        lo, hi = cons["nis_bounds95"]
+        # a gated filter's NIS is a truncated chi-square: judge it by the bounds of that distribution
+        # (filters/consistency.py) where the solution has them, else by the plain chi-square bounds
+        gated = cons.get("nis_gated_bounds95")
+        lo, hi = gated if gated and None not in gated else cons["nis_bounds95"]
+        kind = "gated 95 % bounds" if gated and None not in gated else "95 % bounds"
         ok = lo <= cons["nis_mean"] <= hi
-        verdicts.append(f"- NIS mean {cons['nis_mean']:.3f} over {cons['nis_count']} updates, 95 % bounds "
+        verdicts.append(f"- NIS mean {cons['nis_mean']:.3f} over {cons['nis_count']} updates, {kind} "
                         f"{lo:.3f}-{hi:.3f}: **{'consistent' if ok else 'NOT consistent'}**.")
         if "nis_windows_inside95" in cons:
             verdicts.append(f"- {100 * cons['nis_windows_inside95']:.0f} % of {cons['nis_window']}-update NIS "
