@@ -233,7 +233,9 @@ def cmd_track(args) -> int:
         span = max((float(u.t) for u in res.updates), default=0.0)
         export.write_aem(args.aem, doc, export.sample_times(0.0, span, args.aem_step))
     print(f"spintrack: track: {len(res.updates)} updates of {res.n_pulses} pulses, NIS mean "
-          f"{cons['nis_mean']:.3f} (95 % {cons['nis_bounds95'][0]:.3f}-{cons['nis_bounds95'][1]:.3f}), "
+          f"{cons['nis_mean']:.3f} (95 % {cons['nis_bounds95'][0]:.3f}-{cons['nis_bounds95'][1]:.3f}"
+          + (f"; gated {cons['nis_gated_bounds95'][0]:.3f}-{cons['nis_gated_bounds95'][1]:.3f}"
+             if cons.get("nis_gated_bounds95") and None not in cons["nis_gated_bounds95"] else "") + "), "
           f"{doc['divergences']} divergence(s)", file=sys.stderr)
     for w in warnings:
         print(f"spintrack: warning: {w}", file=sys.stderr)
