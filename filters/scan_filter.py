@@ -12,7 +12,9 @@ one pulse at a time:
 2. **Sky**: the apparent directions of the tracked sources only, at the sets' nominal mid times
    (:class:`~filters.sequential.Sky`'s definition), at nodes at most :data:`NODE_S` apart, interpolated
    linearly: the orbital aberration (3.07 km/s, 2.1 arcsec) turns once a day, so the interpolation error
-   is below ``2.1 arcsec (2 pi 600 s / 86400 s)^2 / 8 = 5e-4 arcsec``.
+   is below ``2.1 arcsec (2 pi 600 s / 86400 s)^2 / 8 = 5e-4 arcsec``. Sets spanning at most
+   :data:`ONE_NODE_S` share one node at mid-span: the aberration moves by at most ``2.1 arcsec (2 pi /
+   86400 s) 60 s = 0.009 arcsec`` (15 ns of transit time at 637 deg/s) from it.
 3. **Candidates** per set from the estimate at its start: the closed-form crossing azimuths of the fixed
    axis (:func:`crossing_azimuths_deg`, numpy) and the inverted cubic azimuth; per pulse the
    :data:`K_CANDIDATES` nearest transits (``searchsorted``), kept if they can enter the pulse's window.
@@ -72,6 +74,7 @@ from filters import sequential as sq
 K_CANDIDATES = 4          # nearest predicted transits examined per pulse
 MAX_ITERATIONS = 8        # fixed-point iterations per data set (associations and linearisation)
 NODE_S = 600.0            # sky directions: interpolation nodes at most this far apart
+ONE_NODE_S = 120.0        # sky directions: sets spanning at most this share one node at mid-span
 ONE_PASS_ROUNDS = 4       # association rounds under the actual priors before the exact fixed point takes over
 ONE_PASS_SETTLED = 0.002  # a set is settled when at most this fraction of its decisions still change
 NEAR_S = 0.05             # nothing predicted within this of a pulse: noise (as the per-pulse filter)
@@ -81,7 +84,8 @@ NEAR_S = 0.05             # nothing predicted within this of a pulse: noise (as 
 def set_directions(sky: "sq.Sky", keep: np.ndarray, set_times: dict) -> dict:
     """``{set_id: (len(keep), 3)}`` apparent directions (S1, rotated like :meth:`Sky.directions`) of
     the tracked sources at each set's nominal time, from nodes at most :data:`NODE_S` apart
-    (linear interpolation, renormalised; error below 5e-4 arcsec, module docstring)."""
+    (linear interpolation, renormalised; error below 5e-4 arcsec, module docstring), or from one node at
+    mid-span when the sets span at most :data:`ONE_NODE_S` (error below 0.009 arcsec)."""
     from skyfield.api import Star
 
     from models import ephemeris as eph
@@ -91,8 +95,8 @@ def set_directions(sky: "sq.Sky", keep: np.ndarray, set_times: dict) -> dict:
     sids = sorted(set_times)
     times = np.array([float(set_times[s]) for s in sids])
     lo, hi = float(times.min()), float(times.max())
-    n_nodes = 1 if hi - lo <= 0 else int(math.ceil((hi - lo) / NODE_S)) + 1
-    nodes = np.linspace(lo, hi, n_nodes) if n_nodes > 1 else np.array([lo])
+    n_nodes = 1 if hi - lo <= ONE_NODE_S else int(math.ceil((hi - lo) / NODE_S)) + 1
+    nodes = np.linspace(lo, hi, n_nodes) if n_nodes > 1 else np.array([0.5 * (lo + hi)])
     n_star = len(sky.star_names)
     star_idx = keep[keep < n_star]
     planet_idx = keep[keep >= n_star] - n_star
@@ -111,21 +115,28 @@ def set_directions(sky: "sq.Sky", keep: np.ndarray, set_times: dict) -> dict:
         for i in range(n_nodes):
             d = np.atleast_2d(eph.apparent_star_directions(sub, time_from_utc(sky.epoch, nodes[i]), pos[i], vel[i]))
             out_nodes[i, cols] = d
-    for p in planet_idx:
-        unit, _ = eph.apparent_body(sky.planets[int(p)], tm, pos, vel)
-        out_nodes[:, col[int(p) + n_star]] = np.atleast_2d(unit)
-    if sky.rotation is not None:
-        out_nodes = out_nodes @ np.asarray(sky.rotation, dtype=float).T
+    # planets at each set's time itself (their parallax from the spacecraft turns once a day: ~1 arcsec a minute)
+    planet_dirs = np.zeros((times.size, keep.size, 3))
+    if planet_idx.size:
+        tm_sets = time_from_utc(sky.epoch, times)
+        pos_s, vel_s = eph.spacecraft_geostationary(tm_sets, sc.longitude_deg, sc.latitude_deg)
+        for p in planet_idx:
+            unit, _ = eph.apparent_body(sky.planets[int(p)], tm_sets, pos_s, vel_s)
+            planet_dirs[:, col[int(p) + n_star]] = np.reshape(unit, (times.size, 3))
+    is_planet = np.zeros(keep.size, dtype=bool)
+    is_planet[[col[int(p) + n_star] for p in planet_idx]] = True
+    rot = None if sky.rotation is None else np.asarray(sky.rotation, dtype=float)
     out = {}
-    for s, t in zip(sids, times):
+    for i, (s, t) in enumerate(zip(sids, times)):
         if n_nodes == 1:
-            d = out_nodes[0]
+            d = out_nodes[0].copy()
         else:
             j = min(int(np.searchsorted(nodes, t, side="right")) - 1, n_nodes - 2)
             w = (t - nodes[j]) / (nodes[j + 1] - nodes[j])
             d = (1.0 - w) * out_nodes[j] + w * out_nodes[j + 1]
-            d = d / np.linalg.norm(d, axis=1, keepdims=True)
-        out[s] = d
+            d[~is_planet] /= np.linalg.norm(d[~is_planet], axis=1, keepdims=True)
+        d[is_planet] = planet_dirs[i, is_planet]
+        out[s] = d if rot is None else d @ rot.T
     return out
 
 

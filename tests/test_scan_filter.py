@@ -246,3 +246,24 @@ def test_fixed_point_fallback_reproduces_per_pulse(runs, monkeypatch):
     sig = ref.sigma()
     worst = max(abs(_d(k, res.parameters[k], ref.parameters[k])) / sig[k] for k in FREE)
     assert worst < 0.01, f"fixed point vs per-pulse: {worst:.4f} sigma"
+
+
+@pytest.mark.parametrize("spread_s", [100.0, 7200.0])
+def test_set_directions_against_sky(spread_s):
+    """The engine's sky directions (one node for a short pass, interpolated nodes for a long one; planets at
+    each set's time) against :meth:`filters.sequential.Sky.directions` at each set's time: the module
+    docstring's bounds, 0.009 arcsec (one node over 60 s either side) and 5e-4 arcsec (interpolation), and
+    the same computation for the planets (1e-6 arcsec)."""
+    cfg = load_config(CONFIG)
+    scenario = load_scenario("ats3-day269")
+    sky = sq.Sky(scenario.epoch, cfg, FixedAxis.spin_axis(scenario.attitude))
+    n_star = len(sky.star_names)
+    keep = np.concatenate([np.arange(0, n_star, 3), n_star + np.arange(len(sky.planets))])
+    times = {s: 30.0 + spread_s * f for s, f in zip(range(1, 6), (0.0, 0.31, 0.52, 0.77, 1.0))}   # off the nodes
+    got = sf.set_directions(sky, keep, times)
+    bound = {100.0: 0.009, 7200.0: 5e-4}[spread_s]
+    for s, t in times.items():
+        ref = sky.directions(s, t)[keep]
+        ang = np.degrees(np.linalg.norm(got[s] - ref, axis=1)) * 3600.0      # chord = angle (rad) here
+        assert np.all(ang[:-len(sky.planets)] < bound), ang.max()
+        assert np.all(ang[-len(sky.planets):] < 1e-6), ang[-len(sky.planets):]
