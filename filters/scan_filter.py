@@ -203,8 +203,11 @@ def predict_candidates(sensor, params: dict, chain: np.ndarray, directions: np.n
     k = k_lo[rep] + (np.arange(rep.size) - np.repeat(np.cumsum(counts) - counts, counts))
     target = target0[rep] + 360.0 * k
     tt = tau_a + (target - s_lo) / rate(0.5 * (tau_a + tau_b))
-    for _ in range(5):
-        tt = tt - (poly(tt) - target) / rate(tt)
+    for _ in range(8):                                 # quadratic convergence: 2-3 steps from the linear guess
+        step = (poly(tt) - target) / rate(tt)
+        tt = tt - step
+        if step.size == 0 or np.max(np.abs(step)) < 1e-13:
+            break
     order = np.argsort(tt, kind="stable")
     return tt[order], rows[rep][order].astype(np.int64), (cols[rep][order] + 1).astype(np.int64)
 
@@ -279,11 +282,12 @@ def residual_gradient(q, tau_s, direction, slit_index):
 
 
 def linearise(n, free_cols, qfix, x, tau, dirs, slit):
-    """Residuals and gradients over the free parameters at ``x`` (one state per row, ``(M, n)``):
-    :func:`residual_gradient` with the fixed parameters ``qfix`` (nine, :data:`sq.PARAM_ORDER`)."""
+    """Residuals and gradients over the free parameters at ``x`` (one state per row, ``(M, n)``, or one
+    state for every row, ``(n,)``): :func:`residual_gradient` with the fixed parameters ``qfix`` (nine,
+    :data:`sq.PARAM_ORDER`)."""
     q = [qfix[i] for i in range(9)]
     for j, col in enumerate(free_cols):
-        q[col] = x[:, j]
+        q[col] = x[..., j]
     r, G = residual_gradient(q, tau, dirs, slit)
     return r, G[:, list(free_cols)]
 
@@ -456,7 +460,7 @@ class SetPass:
         near = cand["valid"][ar, k0]
         rows = np.flatnonzero(near)
         if rows.size:
-            r0, J0 = self._linearise_pairs(rows, k0[rows])
+            r0, J0 = self._linearise_pairs(rows, k0[rows], x0)            # every lin_x is x0 here
             self.r[rows, k0[rows]], self.J[rows, k0[rows]] = r0, J0
             # J (P0 + diag(q) dt) J^T
             S0 = np.sum((J0 @ P0) * J0, axis=1) + (J0 * J0) @ self.qdiag * np.abs(t[rows] - t_last) + f.R
@@ -472,7 +476,7 @@ class SetPass:
         other[ar, k0] = False
         i, k = np.nonzero(other)
         if i.size:
-            self.r[i, k], self.J[i, k] = self._linearise_pairs(i, k)
+            self.r[i, k], self.J[i, k] = self._linearise_pairs(i, k, x0)
         self.lw = None
         if getattr(f.settings, "width_test", False) and cand.get("width") is not None:
             with np.errstate(divide="ignore", invalid="ignore"):
@@ -496,9 +500,11 @@ class SetPass:
         self.r_v = self.r[self.pr, self.pk]
         self.J_v = self.J[self.pr, self.pk]
 
-    def _linearise_pairs(self, rows, ks):
-        """Residual and gradient of candidates ``(rows, ks)`` at the rows' linearisation points."""
-        return self.lin_fn(self.n, self.free_cols, self.qfix, self.lin_x[rows], self.t[rows] - self.t_ref,
+    def _linearise_pairs(self, rows, ks, at=None):
+        """Residual and gradient of candidates ``(rows, ks)`` at the rows' linearisation points (or at the
+        one state ``at``, the same for every row: the axis and slit trigonometry is then done once)."""
+        x = self.lin_x[rows] if at is None else at
+        return self.lin_fn(self.n, self.free_cols, self.qfix, x, self.t[rows] - self.t_ref,
                            self.c["dirs"][rows, ks], self.c["slit"][rows, ks])
 
     def relinearise(self, rows):
@@ -1492,5 +1498,5 @@ def track_tape_scan(tape, config, free: Sequence[str], settings: "sq.FilterSetti
         cut = run.track(pos, b)
         pos = b if cut is None else cut + 1
     for seg in tr.segments:
-        _history(seg.filter)
+        seg.filter._history_builder = _history           # converted when the history is first read
     return sq.result_of(tr, smooth)

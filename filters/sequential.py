@@ -83,6 +83,7 @@ section 4), ``s0_deg`` in [0, 360).
 from __future__ import annotations
 
 import bisect
+import collections.abc
 import math
 from dataclasses import dataclass, field
 from typing import Callable, Mapping, Sequence
@@ -628,7 +629,12 @@ class Filter:
     @property
     def history(self) -> dict:
         """Per update (index 0: the initial state): ``t``, priors, posteriors and ``chain``, with the
-        azimuth terms about each update time (converted from the internal reference, vectorised)."""
+        azimuth terms about each update time (converted from the internal reference, vectorised; an engine
+        that keeps its own arrays, :mod:`filters.scan_filter`, leaves ``_history_builder`` to convert them
+        when the history is first read)."""
+        builder = self.__dict__.pop("_history_builder", None)
+        if builder is not None:
+            builder(self)
         raw = self._raw
         K = len(raw["t"])
         if self._hist is not None and len(self._hist["t"]) == K:
@@ -1326,6 +1332,29 @@ class Tracker:
 
 
 # ------------------------------------------------------------------ results
+class LazyHistory(collections.abc.Mapping):
+    """A filter's :attr:`Filter.history`, converted when first read (a live pass, or a ``track`` run without
+    ``--smooth``, never reads it): a read-only mapping with the same keys and values."""
+
+    def __init__(self, f: "Filter"):
+        self._f = f
+        self._h = None
+
+    def _data(self) -> dict:
+        if self._h is None:
+            self._h = self._f.history
+        return self._h
+
+    def __getitem__(self, key):
+        return self._data()[key]
+
+    def __iter__(self):
+        return iter(self._data())
+
+    def __len__(self):
+        return len(self._data())
+
+
 @dataclass
 class TrackResult:
     layout: Layout
@@ -1358,7 +1387,7 @@ def result_of(tracker: Tracker, smooth: bool = False) -> TrackResult:
     f = good[-1].filter
     params, cov = epoch_estimate(tracker.layout, f.state)
     res = TrackResult(layout=tracker.layout, kind=f.settings.kind, parameters=params, covariance=cov,
-                      updates=f.updates, history=f.history, events=tracker.events, n_pulses=tracker.n_pulses,
+                      updates=f.updates, history=LazyHistory(f), events=tracker.events, n_pulses=tracker.n_pulses,
                       n_rows=tracker.n_rows, n_noise=tracker.n_noise, n_refresh=f.n_refresh, fixed=f.state.fixed,
                       filter=f)
     if smooth and len(f.history["t"]) > 1:
