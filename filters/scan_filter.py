@@ -1315,37 +1315,53 @@ class _Run:
             expected = f.detections_per_scan * f.spin_rate_deg_s / 360.0 * sq.RATE_WINDOW_S
             if expected >= 20:
                 all_t = np.concatenate([_scan_column(f, "t"), out["t"]])
-                order_t = np.sort(all_t)
+                # the updates are in time order (sets in order, pulses in order within a set); sort if not
+                order_t = all_t if np.all(all_t[1:] >= all_t[:-1]) else np.sort(all_t)
                 start_t = tr.segments[-1].start_t
                 # the tracker's checks (once a second, after a gap of > 0.5 s the window restarts), vectorised
                 prev_t = np.concatenate([[tr._last_pulse_t], tp_all[:-1]])
                 since = np.maximum(np.maximum.accumulate(np.where(tp_all - prev_t > 0.5, tp_all, -np.inf)),
                                    tr._rate_since)
+                # the pulses at which the tracker checks: the first at least 1 s after the last check
+                nxt = _first_at_least(tp_all, tp_all, 1.0)
+                i = int(_first_at_least(tp_all, np.array([tr._rate_checked]), 1.0)[0])
+                at = []
+                while i < N:
+                    at.append(i)
+                    i = int(nxt[i])
+                at = np.array(at, dtype=np.int64)
                 checked = tr._rate_checked
                 fired = None
-                i = 0
-                while i < N:
-                    i = max(i, int(np.searchsorted(tp_all, checked + 1.0, side="left")) - 1)
-                    while i < N and tp_all[i] - checked < 1.0:
-                        i += 1
-                    if i >= N:
-                        break
-                    t = float(tp_all[i])
-                    checked = t
-                    if not (t - start_t < 2 * sq.RATE_WINDOW_S or t - since[i] < sq.RATE_WINDOW_S):
-                        n_upd = int(n0 + np.searchsorted(step_of, i, side="right"))
-                        n = n_upd - int(np.searchsorted(order_t[:n_upd], t - sq.RATE_WINDOW_S))
-                        if n < 0.25 * expected:
-                            first.append((i, f"{n} associations over {sq.RATE_WINDOW_S:.0f} s where "
-                                             f"{expected:.0f} were expected"))
-                            fired = i
-                            break
-                    i += 1
+                if at.size:
+                    tc = tp_all[at]
+                    W_r = sq.RATE_WINDOW_S
+                    n_upd = n0 + np.searchsorted(step_of, at, side="right")
+                    n_win = n_upd - np.minimum(np.searchsorted(order_t, tc - W_r, side="left"), n_upd)
+                    fire = ~((tc - start_t < 2 * W_r) | (tc - since[at] < W_r)) & (n_win < 0.25 * expected)
+                    j = int(np.argmax(fire)) if fire.any() else at.size - 1
+                    checked = float(tc[j])
+                    if fire.any():
+                        fired = int(at[j])
+                        first.append((fired, f"{int(n_win[j])} associations over {W_r:.0f} s where "
+                                              f"{expected:.0f} were expected"))
                 end = N - 1 if fired is None else fired
                 tr._last_pulse_t, tr._rate_since, tr._rate_checked = float(tp_all[end]), float(since[end]), checked
         if not first:
             return None, None
         return min(first)
+
+
+def _first_at_least(t: np.ndarray, after: np.ndarray, gap: float) -> np.ndarray:
+    """For each time of ``after``, the index of the first of the sorted times ``t`` with ``t - after >= gap``
+    (``t.size`` if none), decided on the difference as the tracker does (not on ``after + gap``)."""
+    k = np.searchsorted(t, after + gap, side="left")
+    n = t.size
+    while True:                                   # rounding: a - b >= gap and a < b + gap can disagree
+        back = (k > 0) & (t[np.maximum(k - 1, 0)] - after >= gap)
+        fwd = (k < n) & (t[np.minimum(k, n - 1)] - after < gap)
+        if not (back.any() or fwd.any()):
+            return k
+        k = k - back + fwd
 
 
 def _merge_widths(stats: np.ndarray, groups: np.ndarray, log_widths: np.ndarray) -> None:

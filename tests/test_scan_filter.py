@@ -267,3 +267,14 @@ def test_set_directions_against_sky(spread_s):
         ang = np.degrees(np.linalg.norm(got[s] - ref, axis=1)) * 3600.0      # chord = angle (rad) here
         assert np.all(ang[:-len(sky.planets)] < bound), ang.max()
         assert np.all(ang[-len(sky.planets):] < 1e-6), ang[-len(sky.planets):]
+
+
+def test_first_at_least_decides_on_the_difference():
+    """The association-rate check times: the first time ``t_k`` with ``t_k - a >= 1`` (the tracker's test on
+    the difference, which can disagree with ``t_k >= a + 1`` in the last bit), against a direct scan."""
+    rng = np.random.default_rng(5)
+    t = np.sort(np.concatenate([rng.uniform(0.0, 30.0, 400), 0.1 * np.arange(1, 300)]))   # 0.1 steps: rounding
+    after = np.concatenate([t[::7], rng.uniform(-2.0, 31.0, 50), [-np.inf]])
+    got = sf._first_at_least(t, after, 1.0)
+    ref = np.array([next((k for k in range(t.size) if t[k] - a >= 1.0), t.size) for a in after])
+    assert np.array_equal(got, ref)
