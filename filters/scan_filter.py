@@ -421,6 +421,23 @@ class PriorCov:
         P.reshape(P.shape[:-2] + (n * n,))[..., ::n + 1] += self.q * self.dt[rows][..., None]   # the diagonal (a view)
         return P
 
+    def quadratic(self, rows, JJ, JJq):
+        """``J P J^T`` of the prior at each of ``rows`` (pulses) with its own row ``J``, given ``JJ``
+        (:func:`outer_upper`) and ``JJq = (J * J) . q``: one product with the flattened covariances, no
+        matrix-vector product per row."""
+        n = self.Ps.shape[-1]
+        return np.einsum("vk,vk->v", JJ, self.Ps.reshape(-1, n * n)[self.m[rows]]) + JJq * self.dt[rows]
+
+
+def outer_upper(J: np.ndarray) -> np.ndarray:
+    """The flattened ``(n, n)`` weights of ``J P J^T`` for a symmetric ``P``, per row of ``J`` (``(V, n)`` ->
+    ``(V, n n)``): ``J_i J_j`` on the diagonal, ``2 J_i J_j`` above it, zeros below."""
+    n = J.shape[-1]
+    iu, ju = np.triu_indices(n)
+    out = np.zeros((J.shape[0], n * n))
+    out[:, iu * n + ju] = J[:, iu] * J[:, ju] * np.where(iu == ju, 1.0, 2.0)
+    return out
+
 
 class SetPass:
     """The filter over one data set's pulses, batched over the pulses (numpy), iterated to the fixed
@@ -484,6 +501,8 @@ class SetPass:
                 self.lw = np.where(wd > 0, np.log(np.where(wd > 0, wd, 1.0)), np.nan)
         self.win_group = np.zeros(0, dtype=np.int64)
         self._wcache = None
+        self._ccache = None
+        self._base_v = None
         # the valid (pulse, candidate) pairs, in pulse order: the decisions are computed on these only
         # (~1.2 per pulse of the K examined)
         self.pr, self.pk = np.nonzero(cand["valid"])
@@ -499,6 +518,9 @@ class SetPass:
     def _sync_pairs(self):
         self.r_v = self.r[self.pr, self.pk]
         self.J_v = self.J[self.pr, self.pk]
+        self.lin_v = self.lin_x[self.pr]
+        self.JJ_v = outer_upper(self.J_v)
+        self.JJq_v = (self.J_v * self.J_v) @ self.qdiag
 
     def _linearise_pairs(self, rows, ks, at=None):
         """Residual and gradient of candidates ``(rows, ks)`` at the rows' linearisation points (or at the
@@ -533,10 +555,12 @@ class SetPass:
         ar = np.arange(s0, N)
         n_rows = N - s0
         pr, J = self.pr[p0:], self.J_v[p0:]
-        y = self.r_v[p0:] + np.einsum("vn,vn->v", J, xp[pr] - self.lin_x[pr])
+        y = self.r_v[p0:] + np.einsum("vn,vn->v", J, xp[pr] - self.lin_v[p0:])
         if isinstance(Pp, PriorCov) and Pp.Ps.shape[0] == 1:
             # one covariance for every pulse (the set's first state): J P0 J^T + (J * J) q dt, no per-pair gather
-            S = np.sum((J @ Pp.Ps[0]) * J, axis=1) + (J * J) @ Pp.q * Pp.dt[pr] + f.R
+            S = np.sum((J @ Pp.Ps[0]) * J, axis=1) + self.JJq_v[p0:] * Pp.dt[pr] + f.R
+        elif isinstance(Pp, PriorCov):
+            S = Pp.quadratic(pr, self.JJ_v[p0:], self.JJq_v[p0:]) + f.R
         else:
             S = np.einsum("vj,vj->v", np.einsum("vi,vij->vj", J, Pp[pr]), J) + f.R
         V = S.size
@@ -589,29 +613,38 @@ class SetPass:
         p0 = int(np.searchsorted(self.pr, start)) if prev is not None and start > 0 else 0
         g = self.group_v[p0:]                                  # source * 3 + slit - 1 of the valid pairs
         big = self.N + 2
-        ck = (W.tobytes(), self.win_group.tobytes(), first_clutter.tobytes())
-        if self._wcache is None or self._wcache[0] != ck:
+        if self._base_v is None:
             ws = self.wstat.reshape(-1, 3)
             n0, m0, M0 = ws[:, 0], ws[:, 1], ws[:, 2]
             base = np.stack([n0, n0 * m0, M0 + n0 * m0 * m0], axis=1)       # (G, 3): n, sum, sum of squares
-            # source models: per group, cumulative sums over the winners in pulse order
-            lw_w = self.lw[W]
-            okw = np.isfinite(lw_w)
-            keys = self.win_group[okw] * big + W[okw]
-            order = np.argsort(keys, kind="stable")
-            keys = keys[order]
-            vals = np.stack([np.ones(order.size), lw_w[okw][order], lw_w[okw][order] ** 2], axis=1)
-            cum = np.concatenate([np.zeros((1, 3)), np.cumsum(vals, axis=0)])
-            lo = np.searchsorted(keys, self.group_v * big, side="left")
+            self._base_v = base[self.group_v]                               # the filter's models (fixed in a pass)
+        lim_v = limit[self.pr[p0:]]
+        if W.size == 0:
+            st = self._base_v[p0:]
+        else:
+            ck = (W.tobytes(), self.win_group.tobytes())
+            if self._wcache is None or self._wcache[0] != ck:
+                # source models: per group, cumulative sums over the winners in pulse order
+                lw_w = self.lw[W]
+                okw = np.isfinite(lw_w)
+                keys = self.win_group[okw] * big + W[okw]
+                order = np.argsort(keys, kind="stable")
+                keys = keys[order]
+                vals = np.stack([np.ones(order.size), lw_w[okw][order], lw_w[okw][order] ** 2], axis=1)
+                cum = np.concatenate([np.zeros((1, 3)), np.cumsum(vals, axis=0)])
+                lo = np.searchsorted(keys, self.group_v * big, side="left")
+                self._wcache = (ck, self._base_v - cum[lo], keys, cum)     # all pairs (outlives start)
+            _, base_lo, keys, cum = self._wcache
+            hi = np.searchsorted(keys, g * big + lim_v, side="left")
+            st = base_lo[p0:] + cum[hi]                                     # (V, 3)
+        ckc = first_clutter.tobytes()
+        if self._ccache is None or self._ccache[0] != ckc:
             fin = np.isfinite(self.lw)
             lwc = np.where(first_clutter & fin, self.lw, 0.0)
             cnt = (first_clutter & fin).astype(float)
-            cc = np.concatenate([np.zeros((1, 3)), np.cumsum(np.stack([cnt, lwc, lwc * lwc], axis=1), axis=0)])
-            self._wcache = (ck, base[self.group_v] - cum[lo], keys, cum, cc)     # all pairs (outlives start)
-        _, base_lo, keys, cum, cc = self._wcache
-        lim_v = limit[self.pr[p0:]]
-        hi = np.searchsorted(keys, g * big + lim_v, side="left")
-        st = base_lo[p0:] + cum[hi]                            # (V, 3)
+            self._ccache = (ckc, np.concatenate([np.zeros((1, 3)), np.cumsum(np.stack([cnt, lwc, lwc * lwc], axis=1),
+                                                                               axis=0)]))
+        cc = self._ccache[1]
         # clutter model: cumulative over the pulses before
         b0 = self.wnoise
         bst = np.array([b0[0], b0[0] * b0[1], b0[2] + b0[0] * b0[1] ** 2]) + cc[np.minimum(lim_v, self.N)]
