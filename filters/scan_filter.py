@@ -216,13 +216,14 @@ def predict_candidates(sensor, params: dict, chain: np.ndarray, directions: np.n
 _KERNELS: dict = {}
 
 
-def residual_gradient(q, tau_s, direction, slit_index):
+def residual_gradient(q, tau_s, direction, slit_index, columns=None):
     """:func:`filters.sequential.transit_residual` and its gradient over the nine parameters of
     :data:`filters.sequential.PARAM_ORDER`, in closed form (numpy, broadcasting over rows): ``(r (M,),
     dr/dq (M, 9))`` with ``q`` a sequence of nine arrays (M,) or scalars. The chain rule through
     ``g = n . (R(s) u)`` and ``dg/dt = (n1 a2 - n2 a1) sdot pi/180`` (``u = H(xi1, xi2) S``, ``a = R(s) u``
     the first two components, ``n`` the slit normal); tests/test_scan_filter.py checks it against jax's
-    autodiff of the same function."""
+    autodiff of the same function. ``columns``: only these of the nine (in this order), e.g. the free
+    parameters."""
     d = math.pi / 180.0
     M = np.broadcast(np.asarray(tau_s), np.asarray(direction)[..., 0]).shape
     x1, x2 = np.asarray(q[0]) * d, np.asarray(q[1]) * d
@@ -262,22 +263,19 @@ def residual_gradient(q, tau_s, direction, slit_index):
     inv = 1.0 / dg
     r = g * inv
     shape = np.broadcast(r, t).shape
-    out = np.empty(shape + (9,))
-
-    def put(i, g_q, D_q, rate_q=0.0):
-        # r = g / (D rate d): dr = g_q / dg - r (D_q / D + rate_q / rate)
-        out[..., i] = g_q * inv - r * (D_q / D + rate_q / rate)
-
-    put(0, g_x1, D_x1)
-    put(1, g_x2, D_x2)
+    cols = tuple(range(9)) if columns is None else tuple(columns)
+    out = np.empty(shape + (len(cols),))
     one = np.ones(shape)
-    put(2, g_s * one, D_s)
-    put(3, g_s * t, D_s * t, 1.0)
-    put(4, g_s * t2, D_s * t2, t)
-    put(5, g_s * t3, D_s * t3, t2)
-    put(6, g_rho * k6, D_rho * k6)
-    put(7, g_sg, D_sg)
-    put(8, g_rho, D_rho)
+    # r = g / (D rate d): dr = g_q / dg - r (D_q / D + rate_q / rate), per parameter (g_q, D_q, rate_q; None: 0)
+    partial = {0: lambda: (g_x1, D_x1, None), 1: lambda: (g_x2, D_x2, None), 2: lambda: (g_s * one, D_s, None),
+               3: lambda: (g_s * t, D_s * t, 1.0), 4: lambda: (g_s * t2, D_s * t2, t),
+               5: lambda: (g_s * t3, D_s * t3, t2), 6: lambda: (g_rho * k6, D_rho * k6, None),
+               7: lambda: (g_sg, D_sg, None), 8: lambda: (g_rho, D_rho, None)}
+    r_D, r_rate = r / D, r / rate
+    for j, i in enumerate(cols):
+        g_q, D_q, rate_q = partial[i]()
+        col = g_q * inv - D_q * r_D
+        out[..., j] = col if rate_q is None else col - rate_q * r_rate
     return r, out
 
 
@@ -288,8 +286,7 @@ def linearise(n, free_cols, qfix, x, tau, dirs, slit):
     q = [qfix[i] for i in range(9)]
     for j, col in enumerate(free_cols):
         q[col] = x[..., j]
-    r, G = residual_gradient(q, tau, dirs, slit)
-    return r, G[:, list(free_cols)]
+    return residual_gradient(q, tau, dirs, slit, free_cols)
 
 
 def _kf_kernel(n: int):
@@ -423,20 +420,17 @@ class PriorCov:
 
     def quadratic(self, rows, JJ, JJq):
         """``J P J^T`` of the prior at each of ``rows`` (pulses) with its own row ``J``, given ``JJ``
-        (:func:`outer_upper`) and ``JJq = (J * J) . q``: one product with the flattened covariances, no
+        (:func:`outer_flat`) and ``JJq = (J * J) . q``: one product with the flattened covariances, no
         matrix-vector product per row."""
         n = self.Ps.shape[-1]
         return np.einsum("vk,vk->v", JJ, self.Ps.reshape(-1, n * n)[self.m[rows]]) + JJq * self.dt[rows]
 
 
-def outer_upper(J: np.ndarray) -> np.ndarray:
-    """The flattened ``(n, n)`` weights of ``J P J^T`` for a symmetric ``P``, per row of ``J`` (``(V, n)`` ->
-    ``(V, n n)``): ``J_i J_j`` on the diagonal, ``2 J_i J_j`` above it, zeros below."""
-    n = J.shape[-1]
-    iu, ju = np.triu_indices(n)
-    out = np.zeros((J.shape[0], n * n))
-    out[:, iu * n + ju] = J[:, iu] * J[:, ju] * np.where(iu == ju, 1.0, 2.0)
-    return out
+def outer_flat(J: np.ndarray) -> np.ndarray:
+    """The flattened outer products ``J_i J_j`` of each row of ``J`` (``(V, n)`` -> ``(V, n n)``):
+    ``outer_flat(J) . P.ravel() = J P J^T``."""
+    V, n = J.shape
+    return (J[:, :, None] * J[:, None, :]).reshape(V, n * n)
 
 
 class SetPass:
@@ -519,7 +513,7 @@ class SetPass:
         self.r_v = self.r[self.pr, self.pk]
         self.J_v = self.J[self.pr, self.pk]
         self.lin_v = self.lin_x[self.pr]
-        self.JJ_v = outer_upper(self.J_v)
+        self.JJ_v = outer_flat(self.J_v)
         self.JJq_v = (self.J_v * self.J_v) @ self.qdiag
 
     def _linearise_pairs(self, rows, ks, at=None):
