@@ -612,6 +612,7 @@ class SetPass:
             n0, m0, M0 = ws[:, 0], ws[:, 1], ws[:, 2]
             base = np.stack([n0, n0 * m0, M0 + n0 * m0 * m0], axis=1)       # (G, 3): n, sum, sum of squares
             self._base_v = base[self.group_v]                               # the filter's models (fixed in a pass)
+            self._n_groups = base.shape[0]
         lim_v = limit[self.pr[p0:]]
         if W.size == 0:
             st = self._base_v[p0:]
@@ -621,12 +622,16 @@ class SetPass:
                 # source models: per group, cumulative sums over the winners in pulse order
                 lw_w = self.lw[W]
                 okw = np.isfinite(lw_w)
-                keys = self.win_group[okw] * big + W[okw]
-                order = np.argsort(keys, kind="stable")
-                keys = keys[order]
-                vals = np.stack([np.ones(order.size), lw_w[okw][order], lw_w[okw][order] ** 2], axis=1)
+                gw = self.win_group[okw]
+                # W is in pulse order: a stable sort by group alone orders by (group, pulse) (radix sort on int16)
+                order = np.argsort(gw.astype(np.int16) if self._n_groups < 2 ** 15 else gw, kind="stable")
+                keys = (gw * big + W[okw])[order]
+                lw_s = lw_w[okw][order]
+                vals = np.stack([np.ones(order.size), lw_s, lw_s * lw_s], axis=1)
                 cum = np.concatenate([np.zeros((1, 3)), np.cumsum(vals, axis=0)])
-                lo = np.searchsorted(keys, self.group_v * big, side="left")
+                # the first winner of each pair's group: the winners of the groups before it
+                start = np.concatenate([[0], np.cumsum(np.bincount(gw, minlength=self._n_groups))])
+                lo = start[self.group_v]
                 self._wcache = (ck, self._base_v - cum[lo], keys, cum)     # all pairs (outlives start)
             _, base_lo, keys, cum = self._wcache
             hi = np.searchsorted(keys, g * big + lim_v, side="left")
