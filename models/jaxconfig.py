@@ -12,12 +12,23 @@ test's subprocess) does not compile the sensor models again: a cold
 ``spintrack simulate explorer11`` falls from ~37 s to ~10 s on a loaded
 2-core machine. ``SPINTRACK_JAX_CACHE=0`` turns it off. jax keys the cache
 by its version and the exact computation, so a stale entry is never reused.
+
+CPU kernels are dispatched synchronously (``jax_cpu_enable_async_dispatch`` off; see below).
 """
 import os
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
+
+# spintrack calls many small compiled kernels from Python loops (a Kalman recursion per data set, a sensor
+# model per iteration) and converts each result at once: dispatching them on the calling thread saves the
+# hand-over to jax's worker thread, ~40 us a call on a 2-core machine (SPINTRACK_JAX_ASYNC=1 restores it)
+if os.environ.get("SPINTRACK_JAX_ASYNC", "0") != "1":
+    try:
+        jax.config.update("jax_cpu_enable_async_dispatch", False)
+    except (AttributeError, KeyError):  # pragma: no cover - a jax without the option
+        pass
 
 if os.environ.get("SPINTRACK_JAX_CACHE", "1") != "0":
     try:
