@@ -291,7 +291,7 @@ def linearise(n, free_cols, qfix, x, tau, dirs, slit):
 
 def _kf_kernel(n: int):
     """jit of the Kalman filter over given scalar measurements ``z = H dx + v`` (``v ~ N(0, R)``), with the
-    random-walk prior ``P + diag(q dt)`` before each: ``jax.lax.scan``, Joseph form, symmetrised -- the
+    random-walk prior ``P + diag(q dt)`` before each: ``jax.lax.scan``, Joseph form (written symmetric) -- the
     per-pulse filter's update once the associations and the measurement rows are known."""
     key = ("kf", n)
     if key not in _KERNELS:
@@ -304,9 +304,10 @@ def _kf_kernel(n: int):
             PH = jnp.sum(Pp * H[None, :], axis=1)
             S = jnp.sum(H * PH) + R
             K = PH / S
-            # Joseph form (I - K H) P (I - K H)^T + R K K^T, expanded: P - K PH^T - PH K^T + S K K^T
-            Pn = Pp - K[:, None] * PH[None, :] - PH[:, None] * K[None, :] + S * K[:, None] * K[None, :]
-            Pn = 0.5 * (Pn + Pn.T)
+            # Joseph form (I - K H) P (I - K H)^T + R K K^T, expanded: P - (K PH^T + PH K^T) + S (K K^T), each
+            # term symmetric as written (entry ij and ji are the same products summed in the other order), so no
+            # symmetrisation step: the asymmetry left is rounding of fused multiply-adds, ~1e-19 of the entries
+            Pn = Pp - (K[:, None] * PH[None, :] + PH[:, None] * K[None, :]) + S * (K[:, None] * K[None, :])
             nu = z - jnp.sum(H * dx)
             dxn = dx + K * nu
             return (dxn, Pn, q), (dxn, Pn, nu, S)
@@ -316,7 +317,8 @@ def _kf_kernel(n: int):
         @jax.jit
         def run(dx0, P0, q, H, z, R, dt, m):
             # chunks of 8 unrolled steps in a while loop that stops after the m real rows: the padded bucket
-            # fixes the compiled shape, not the work
+            # fixes the compiled shape, not the work; P0 symmetrised once (rounding does not accumulate over sets)
+            P0 = 0.5 * (P0 + P0.T)
             size = H.shape[0]
             nch = size // chunk
             xs = (H.reshape(nch, chunk, n), z.reshape(nch, chunk), R.reshape(nch, chunk), dt.reshape(nch, chunk))
@@ -1464,12 +1466,9 @@ def _history(f) -> None:
     for key in ("prior", "post"):
         x = col["x_" + key]
         P = col["P_" + key]
-        # T = identity but the chain block: only the chain rows and columns change
-        # (in place on the concatenated copy, rows then columns, ascending: each row or column added is still the
-        # original; then the symmetrisation 0.5 (Ps + Ps^T), which changes only the chain rows and columns, and
-        # of those only the chain-chain block when P is exactly symmetric (the engine's are: the Kalman kernel
-        # symmetrises each posterior): a chain row's other entries are then the same sums in the same order as
-        # the chain column's. The first n0 (not the engine's) are symmetrised in full.)
+        # T = identity but the chain block: only the chain rows and columns change (in place on the concatenated
+        # copy, rows then columns, ascending: each row or column added is still the original), then the
+        # symmetrisation 0.5 (Ps + Ps^T) of Filter.history
         Ps = P
         if nc:
             xs = shift(x, ic, 1)
@@ -1479,22 +1478,9 @@ def _history(f) -> None:
             for i, ia in enumerate(ic):
                 for j in range(i + 1, len(ic)):
                     Ps[:, :, ia] += coef[j - i][:, None] * Ps[:, :, ic[j]]
-            cb = slice(ic[0], ic[-1] + 1) if ic == list(range(ic[0], ic[-1] + 1)) else ic
-            head = Ps[:n0]
-            sym = 0.5 * (head[:, cb, :] + np.swapaxes(head[:, :, cb], 1, 2))
-            head[:, cb, :] = sym
-            head[:, :, cb] = np.swapaxes(sym, 1, 2)
-            tail_ = Ps[n0:]
-            if isinstance(cb, slice):
-                blk = tail_[:, cb, cb]
-                blk[...] = 0.5 * (blk + np.swapaxes(blk, 1, 2))
-            else:
-                ix = np.ix_(np.arange(K - n0), cb, cb)
-                blk = tail_[ix]
-                tail_[ix] = 0.5 * (blk + np.swapaxes(blk, 1, 2))
         else:
             xs = x.copy()
-            Ps = 0.5 * (Ps + np.transpose(Ps, (0, 2, 1)))
+        Ps = 0.5 * (Ps + np.transpose(Ps, (0, 2, 1)))
         if key == "post":
             chain = shift(np.concatenate([x[:, ic], tails], axis=1), [0, 1, 2, 3], 1)
             chain[:, 0] %= 360.0
