@@ -502,6 +502,7 @@ class SetPass:
         # the valid (pulse, candidate) pairs, in pulse order: the decisions are computed on these only
         # (~1.2 per pulse of the K examined)
         self.pr, self.pk = np.nonzero(cand["valid"])
+        self.has_pair = cand["valid"].any(axis=1)
         self.pid = np.full((N, K), -1, dtype=np.int64)
         self.pid[self.pr, self.pk] = np.arange(self.pr.size)
         self.k0p = np.maximum(self.pid[ar, k0], 0)
@@ -511,12 +512,23 @@ class SetPass:
         self.lw_v = None if self.lw is None else self.lw[self.pr]
         self._sync_pairs()
 
-    def _sync_pairs(self):
-        self.r_v = self.r[self.pr, self.pk]
-        self.J_v = self.J[self.pr, self.pk]
-        self.lin_v = self.lin_x[self.pr]
-        self.JJ_v = outer_flat(self.J_v)
-        self.JJq_v = (self.J_v * self.J_v) @ self.qdiag
+    def _sync_pairs(self, v=None):
+        """The per-pair copies (residual, gradient, linearisation point, gradient products) of every valid pair,
+        or of the pairs ``v`` only."""
+        if v is None:
+            self.r_v = self.r[self.pr, self.pk]
+            self.J_v = self.J[self.pr, self.pk]
+            self.lin_v = self.lin_x[self.pr]
+            self.JJ_v = outer_flat(self.J_v)
+            self.JJq_v = (self.J_v * self.J_v) @ self.qdiag
+            return
+        i, k = self.pr[v], self.pk[v]
+        self.r_v[v] = self.r[i, k]
+        J = self.J[i, k]
+        self.J_v[v] = J
+        self.lin_v[v] = self.lin_x[i]
+        self.JJ_v[v] = outer_flat(J)
+        self.JJq_v[v] = (J * J) @ self.qdiag
 
     def _linearise_pairs(self, rows, ks, at=None):
         """Residual and gradient of candidates ``(rows, ks)`` at the rows' linearisation points (or at the
@@ -532,7 +544,7 @@ class SetPass:
         i, k = np.nonzero(self.c["valid"] & sub[:, None])
         if i.size:
             self.r[i, k], self.J[i, k] = self._linearise_pairs(i, k)
-            self._sync_pairs()
+            self._sync_pairs(self.pid[i, k])
 
     # ------------------------------------------------------------------
     def decide(self, xp, Pp, ncl_before, first_win, limit, wl, start=0, prev=None):
@@ -711,10 +723,13 @@ class SetPass:
         win = np.zeros(valid.size, dtype=bool)
         i = np.flatnonzero(valid)
         if i.size:
-            cb = cid[i]
-            order = np.lexsort((i, -score[i], cb))
-            first = np.concatenate([[True], cb[order][1:] != cb[order][:-1]])
-            win[i[order[first]]] = True
+            cb, sc = cid[i], score[i]
+            best = np.full(int(cb.max()) + 1, -np.inf)
+            np.maximum.at(best, cb, sc)
+            top = sc == best[cb]                                  # the best score of its transit (ties: all)
+            first = np.full(best.size, valid.size)
+            np.minimum.at(first, cb[top], i[top])                 # the earliest of them
+            win[first[first < valid.size]] = True
         return win
 
     def filter(self, win, kb, ukf_priors=None, prev=None, start=0):
@@ -1145,7 +1160,7 @@ class _Run:
                 res = sp.filter(w, kb, ukf_priors)
             xp, Pp = sp.priors(res)
             move = np.abs(xp - sp.lin_x) > L.tol[None, :]
-            stale = np.flatnonzero(np.any(move, axis=1) & sp.c["valid"].any(axis=1))
+            stale = np.flatnonzero(np.any(move, axis=1) & sp.has_pair)
             if stale.size:
                 sp.lin_x[stale] = xp[stale]
                 sp.relinearise(stale)
@@ -1262,7 +1277,7 @@ class _Run:
             ncl_before = ncl0 + np.concatenate([[0], np.cumsum(~win)[:-1]])
             # re-linearise the pulses whose prior moved from their linearisation point
             move = np.abs(xp - sp.lin_x) > L.tol[None, :]
-            stale = np.flatnonzero(np.any(move, axis=1) & sp.c["valid"].any(axis=1))
+            stale = np.flatnonzero(np.any(move, axis=1) & sp.has_pair)
             if stale.size:
                 sp.lin_x[stale] = xp[stale]
                 sp.relinearise(stale)
