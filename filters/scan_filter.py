@@ -573,7 +573,7 @@ class SetPass:
             S = np.einsum("vj,vj->v", np.einsum("vi,vij->vj", J, Pp[pr]), J) + f.R
         V = S.size
         if V:
-            w = np.maximum(s.window_min_s, 6.0 * np.sqrt(S[np.clip(self.k0p[s0:] - p0, 0, V - 1)]))
+            w = np.maximum(s.window_min_s, 6.0 * np.sqrt(S[np.minimum(np.maximum(self.k0p[s0:] - p0, 0), V - 1)]))
         else:
             w = np.full(n_rows, s.window_min_s)
         nis = y * y / S
@@ -585,7 +585,7 @@ class SetPass:
         bp = self.pid[ar, kb]
         at = bp >= 0
         if V:
-            bp = np.clip(bp - p0, 0, V - 1)
+            bp = np.minimum(np.maximum(bp - p0, 0), V - 1)
             has = at & ok[bp]
             sb, Sb, nb, yb = score[bp], S[bp], nis[bp], y[bp]
         else:
@@ -1027,7 +1027,7 @@ class _Run:
             i0 = np.searchsorted(tpred, tp_all)
             c_ = i0[:, None] + np.arange(-(K // 2), K - K // 2)[None, :]
             inside = (c_ >= 0) & (c_ < n_c)
-            c_ = np.clip(c_, 0, n_c - 1)
+            c_ = np.minimum(np.maximum(c_, 0), n_c - 1)
             gap = np.abs(tpred[c_] - tp_all[:, None])
             cid[:N] = c_
             valid[:N] = inside & (gap <= NEAR_S)
