@@ -216,25 +216,27 @@ def predict_candidates(sensor, params: dict, chain: np.ndarray, directions: np.n
 _KERNELS: dict = {}
 
 
-def residual_gradient(q, tau_s, direction, slit_index, columns=None):
+def residual_gradient(q, tau_s, direction, slit_index, columns=None, source=None):
     """:func:`filters.sequential.transit_residual` and its gradient over the nine parameters of
     :data:`filters.sequential.PARAM_ORDER`, in closed form (numpy, broadcasting over rows): ``(r (M,),
     dr/dq (M, 9))`` with ``q`` a sequence of nine arrays (M,) or scalars. The chain rule through
     ``g = n . (R(s) u)`` and ``dg/dt = (n1 a2 - n2 a1) sdot pi/180`` (``u = H(xi1, xi2) S``, ``a = R(s) u``
     the first two components, ``n`` the slit normal); tests/test_scan_filter.py checks it against jax's
     autodiff of the same function. ``columns``: only these of the nine (in this order), e.g. the free
-    parameters."""
+    parameters. ``source``: ``direction`` holds one row per source and ``source`` the row of each residual
+    (the axis angles must then be the same for every row): the axis terms are computed once per source."""
     d = math.pi / 180.0
-    M = np.broadcast(np.asarray(tau_s), np.asarray(direction)[..., 0]).shape
     x1, x2 = np.asarray(q[0]) * d, np.asarray(q[1]) * d
     c1, s1, c2, s2 = np.cos(x1), np.sin(x1), np.cos(x2), np.sin(x2)
     S1, S2, S3 = direction[..., 0], direction[..., 1], direction[..., 2]
-    u1 = c2 * S1 + s1 * s2 * S2 - c1 * s2 * S3
-    u2 = c1 * S2 + s1 * S3
-    u3 = s2 * S1 - s1 * c2 * S2 + c1 * c2 * S3
-    # du/dxi1, du/dxi2 (per radian)
-    u1_1, u2_1, u3_1 = c1 * s2 * S2 + s1 * s2 * S3, -s1 * S2 + c1 * S3, -c1 * c2 * S2 - s1 * c2 * S3
-    u1_2, u3_2 = -s2 * S1 + s1 * c2 * S2 - c1 * c2 * S3, u1 * 0.0 + (c2 * S1 + s1 * s2 * S2 - c1 * s2 * S3)
+    # u = H(xi1, xi2) S and its partials per radian of xi1 and xi2 (du3/dxi2 = u1)
+    terms = (c2 * S1 + s1 * s2 * S2 - c1 * s2 * S3, c1 * S2 + s1 * S3, s2 * S1 - s1 * c2 * S2 + c1 * c2 * S3,
+             c1 * s2 * S2 + s1 * s2 * S3, -s1 * S2 + c1 * S3, -c1 * c2 * S2 - s1 * c2 * S3,
+             -s2 * S1 + s1 * c2 * S2 - c1 * c2 * S3)
+    if source is not None:
+        terms = tuple(np.broadcast_to(u, np.shape(direction)[:-1])[source] for u in terms)
+    u1, u2, u3, u1_1, u2_1, u3_1, u1_2 = terms
+    u3_2 = u1
     t = tau_s
     t2, t3 = t * t / 2.0, t * t * t / 6.0
     s = q[2] + q[3] * t + q[4] * t2 + q[5] * t3
@@ -279,14 +281,14 @@ def residual_gradient(q, tau_s, direction, slit_index, columns=None):
     return r, out
 
 
-def linearise(n, free_cols, qfix, x, tau, dirs, slit):
+def linearise(n, free_cols, qfix, x, tau, dirs, slit, source=None):
     """Residuals and gradients over the free parameters at ``x`` (one state per row, ``(M, n)``, or one
     state for every row, ``(n,)``): :func:`residual_gradient` with the fixed parameters ``qfix`` (nine,
     :data:`sq.PARAM_ORDER`)."""
     q = [qfix[i] for i in range(9)]
     for j, col in enumerate(free_cols):
         q[col] = x[..., j]
-    return residual_gradient(q, tau, dirs, slit, free_cols)
+    return residual_gradient(q, tau, dirs, slit, free_cols, source)
 
 
 def _kf_kernel(n: int):
@@ -533,6 +535,10 @@ class SetPass:
     def _linearise_pairs(self, rows, ks, at=None):
         """Residual and gradient of candidates ``(rows, ks)`` at the rows' linearisation points (or at the
         one state ``at``, the same for every row: the axis and slit trigonometry is then done once)."""
+        if at is not None and "src_dirs" in self.c:
+            # one state: the axis terms once per source
+            return self.lin_fn(self.n, self.free_cols, self.qfix, at, self.t[rows] - self.t_ref, self.c["src_dirs"],
+                               self.c["slit"][rows, ks], source=self.c["src"][rows, ks])
         x = self.lin_x[rows] if at is None else at
         return self.lin_fn(self.n, self.free_cols, self.qfix, x, self.t[rows] - self.t_ref,
                            self.c["dirs"][rows, ks], self.c["slit"][rows, ks])
@@ -1041,6 +1047,9 @@ class _Run:
         cand = {"cid": cid[:N], "valid": valid[:N], "k0": k0[:N], "dirs": cand_dirs[:N], "slit": cand_slit[:N],
                 "logp": logp[:N], "group": group, "width": np.asarray(self.tape.width, dtype=float)[idx],
                 "tpred": tpred[cid] if n_c else np.zeros((N, K))}
+        if n_c:
+            cand["src"] = src[cid]
+        per_source = {"src_dirs": dirs}                      # not per pulse: passed whole to every SetPass
         free_cols = tuple(sq.PARAM_ORDER.index(k) for k in L.free)
         qfix = np.array([float(lin.chain[sq.CHAIN.index(k)]) if k in sq.CHAIN else float(p[k]) for k in sq.PARAM_ORDER])
         ukf = f.settings.kind == "ukf"
@@ -1056,6 +1065,8 @@ class _Run:
         while s0 < N:
             rng = slice(s0, N)
             sub = {k: v[rng] for k, v in cand.items()}
+            if n_c:
+                sub.update(per_source)
             sp = SetPass(f, x, P, t_last, tp_all[rng], sub, qfix, t_ref, free_cols, linearise, wstat, wnoise)
             res, win, kb, first_clutter, settled, p_stable = self._one_pass(sp, ncl, ukf, n_c, group[rng], L)
             n_sub = N - s0

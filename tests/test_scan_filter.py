@@ -209,6 +209,13 @@ def test_closed_form_gradient_matches_jax():
     err_g = float(np.max(np.abs(G - np.asarray(Gj)) / np.max(np.abs(np.asarray(Gj)), axis=0)))
     assert err_r < 1e-12, f"residual differs by {err_r:.2e} s"
     assert err_g < 1e-12, f"gradient differs by {err_g:.2e} of its column scale"
+    # one state for every row, the axis terms per source (the engine's first linearisation of a set), and a
+    # subset of the columns: the same numbers as the per-row evaluation
+    src = rng.integers(0, 40, M)
+    q0 = list(q[0])
+    r1, G1 = sf.residual_gradient(q0, tau, d[src], slit)
+    r2, G2 = sf.residual_gradient(q0, tau, d[:40], slit, columns=(0, 1, 2, 3, 4, 7, 8), source=src)
+    assert np.allclose(r2, r1, rtol=1e-14, atol=0) and np.allclose(G2, G1[:, [0, 1, 2, 3, 4, 7, 8]], rtol=1e-13, atol=0)
 
 
 def test_history_and_update_records_as_the_filter_builds_them(runs):
