@@ -556,8 +556,8 @@ class SetPass:
     def decide(self, xp, Pp, ncl_before, first_win, limit, wl, start=0, prev=None):
         """The best gated candidate of every pulse under the priors ``(xp, Pp)`` (per pulse): window, gate,
         score (with the width log-likelihood ratio ``wl``, per valid pair), transits used before
-        (``first_win[cid] < limit``), the clutter likelihood-ratio test with the clutter counts ``ncl_before``
-        and the rarely-detected-source posterior test (:meth:`sq.Filter._associate`). Returns ``(valid, kb,
+        (``first_win[cid] < limit``; ``first_win=None``: none), the clutter likelihood-ratio test with the
+        clutter counts ``ncl_before`` and the rarely-detected-source posterior test (:meth:`sq.Filter._associate`). Returns ``(valid, kb,
         cid, score, y, S, nis_limit)``. With ``prev`` (an earlier call's return) only the pulses from ``start``
         on are decided, the earlier ones copied from ``prev``: the caller guarantees that their inputs (prior,
         clutter count, width ratio, linearisation) are those of that call."""
@@ -583,7 +583,9 @@ class SetPass:
         else:
             w = np.full(n_rows, s.window_min_s)
         nis = y * y / S
-        ok = (np.abs(y) <= w[pr - s0]) & (nis <= f.gate) & ~(first_win[self.cid_v[p0:]] < limit[pr])
+        ok = (np.abs(y) <= w[pr - s0]) & (nis <= f.gate)
+        if first_win is not None:
+            ok &= ~(first_win[self.cid_v[p0:]] < limit[pr])
         score = -0.5 * nis - 0.5 * np.log(S) + self.logp_v[p0:] + wl[p0:]
         dense = np.full((n_rows, self.K), -np.inf)
         dense[pr - s0, self.pk[p0:]] = np.where(ok, np.maximum(score, -1e300), -np.inf)
@@ -1142,7 +1144,7 @@ class _Run:
         ncl_before = ncl0 + rate0 * (sp.t - sp.t[0])
         empty = np.zeros(0, dtype=np.int64)
         wl = sp.width_ratio(ar, empty, np.zeros(N, dtype=bool))
-        no_use = np.full(max(n_c, 1), N + 1, dtype=np.int64)
+        no_use = None                                    # no transit is used before the set: no such test
         P_first = PriorCov(sp.P0[None], np.zeros(N, dtype=np.int64), np.abs(sp.t - sp.t_last), sp.qdiag)
         valid, kb, cb, sb, _, _, lim = sp.decide(np.broadcast_to(sp.x0, (N, sp.n)), P_first, ncl_before, no_use,
                                                  ar, wl)
