@@ -467,9 +467,11 @@ class SetPass:
         self.lin_x = np.broadcast_to(x0, (N, self.n)).copy()
         self.r = np.zeros((N, K))
         self.J = np.zeros((N, K, self.n))
-        # linearise the nearest candidate of each pulse, then only the candidates that can enter its window:
+        # linearise the nearest candidate of each pulse, then keep only the candidates that can enter its window:
         # |predicted - t| within 1.2 max(window_min, 6 sqrt(S0)) + 5 sqrt(S0) (S0 under the set's first prior,
-        # which only shrinks within a set; 5 sqrt(S0) bounds how far the prediction moves meanwhile)
+        # which only shrinks within a set; 5 sqrt(S0) bounds how far the prediction moves meanwhile). A pulse
+        # left without a candidate (a quarter of them: clutter far from every transit) fails every round's
+        # window as it would with its nearest one: noise, its first association empty
         ar = np.arange(N)
         k0 = cand["k0"]
         near = cand["valid"][ar, k0]
@@ -484,7 +486,6 @@ class SetPass:
             reach[rows] = 1.2 * w0 + 5.0 * np.sqrt(S0)
             gap = np.abs(cand["tpred"] - t[:, None])
             cand["valid"] = cand["valid"] & (gap <= reach[:, None])
-            cand["valid"][rows, k0[rows]] = True
         else:
             cand["valid"] = cand["valid"] & False
         other = cand["valid"].copy()
