@@ -1367,7 +1367,13 @@ class _Run:
         last = np.maximum.accumulate(np.maximum(upd_t, last0))
         cand = np.flatnonzero(~done & (tp_all - last >= s.starve_scans * period))
         if cand.size:
-            passed = np.searchsorted(tpred, tp_all[cand]) - np.searchsorted(tpred, last[cand], side="right")
+            # the transits predicted since the last update while pulses were arriving: not those of a gap in the
+            # data (> 0.5 s without a pulse, the rate check's rule; the tracker's transit table starts anew after
+            # one), which no filter could have seen
+            prev_t = np.concatenate([[tr._last_pulse_t], tp_all[:-1]])
+            resumed = np.maximum.accumulate(np.where(tp_all - prev_t > 0.5, tp_all, -np.inf))
+            since = np.maximum(last[cand], resumed[cand] - 0.01)
+            passed = np.searchsorted(tpred, tp_all[cand]) - np.searchsorted(tpred, since, side="right")
             hit = np.flatnonzero(passed >= 10)
             if hit.size:
                 i = int(cand[hit[0]])

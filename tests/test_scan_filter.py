@@ -285,3 +285,25 @@ def test_first_at_least_decides_on_the_difference():
     got = sf._first_at_least(t, after, 1.0)
     ref = np.array([next((k for k in range(t.size) if t[k] - a >= 1.0), t.size) for a in after])
     assert np.array_equal(got, ref)
+
+
+def test_a_gap_in_the_data_is_not_a_divergence():
+    """A 30 s gap from the middle of a data set into a later one (the issue's robustness case): no pulses arrive,
+    so no filter can associate the transits predicted meanwhile. Reference: the per-pulse tracker on the same rows, which does
+    not diverge there; the scan engine must not either, and must take the same updates."""
+    scenario = dataclasses.replace(load_scenario("ats3-day269"), n_sets=4)
+    sim = simulate(scenario, 31)
+    tape, cfg = simulation_to_tape(scenario, sim), load_config(CONFIG)
+    t_gap = float(np.min(tape.t[tape.set_id == 2])) + 5.0         # the pass resumes in set 4
+    keep = np.flatnonzero((tape.t < t_gap) | (tape.t > t_gap + 30.0))
+    sub = tape.select(keep)
+    src, sl = list(sim.source), np.asarray(sim.slit)
+    init_sub = sq.batch_initializer(cfg, FREE, labels=lambda rows: ([src[keep[i]] for i in rows], sl[keep[rows]]))
+    st = sq.FilterSettings()
+    ref = sq.track_tape(sub, cfg, FREE, st, initializer=init_sub)
+    res = sf.track_tape_scan(sub, cfg, FREE, st, initializer=init_sub)
+    diverged = [e for e in res.events if e["event"] == "divergence"]
+    assert not [e for e in ref.events if e["event"] == "divergence"]
+    assert not diverged, diverged
+    rows_ref, rows = {u.row for u in ref.updates}, {u.row for u in res.updates}
+    assert len(rows_ref ^ rows) <= 0.005 * len(rows_ref)
