@@ -72,6 +72,7 @@ Example::
 from __future__ import annotations
 
 import csv
+import functools
 import hashlib
 import io
 import json
@@ -383,14 +384,21 @@ def parse_hip2(path, magnitude_limit: float) -> dict[str, np.ndarray]:
     return out
 
 
+@functools.lru_cache(maxsize=16)
+def _resolved(path: str) -> str:
+    """``Path(path).resolve()`` (symlinks followed), once per process: the key of a source is checked on every
+    call of :func:`load_bright_stars`, and resolving walks the whole path."""
+    return str(Path(path).resolve())
+
+
 def _source_key(path: Path) -> dict:
     st = path.stat()
-    return {"path": str(path.resolve()), "size": int(st.st_size),
+    return {"path": _resolved(str(path)), "size": int(st.st_size),
             "mtime_ns": int(st.st_mtime_ns), "format": CACHE_FORMAT}
 
 
 def _cache_file(path: Path) -> Path:
-    digest = hashlib.sha1(str(path.resolve()).encode()).hexdigest()[:12]
+    digest = hashlib.sha1(_resolved(str(path)).encode()).hexdigest()[:12]
     return cache_dir() / f"hip2_bright_{digest}.npz"
 
 

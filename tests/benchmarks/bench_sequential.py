@@ -135,7 +135,9 @@ def robustness(seed=31, gap_s=30.0, spin_error=0.005, noise_rate=300.0, n_sets=6
     labels + batch of the next set) and end with the accuracy of a clean start on the same tape.
     ``clutter_test`` (default on): the likelihood-ratio test against the measured clutter density (at 300 noise
     pulses/s without it 15 % of the updates are wrong pulses and the clean start diverges after
-    the gap)."""
+    the gap). Both engines: the per-pulse tracker (keys ``clean``, ``wrong spin``) and the scan engine, the
+    default of ``track`` for a tape file (``scan clean``, ``scan wrong spin``)."""
+    from filters import scan_filter as sf
     from filters import sequential as sq
 
     sim, tape, cfg = _sim(n_sets, seed, noise_rate_hz=noise_rate)
@@ -150,9 +152,12 @@ def robustness(seed=31, gap_s=30.0, spin_error=0.005, noise_rate=300.0, n_sets=6
     rows1 = np.flatnonzero(sub.set_id == 1)
     (p, cov), info = init_sub(sub.select(rows1), rows1)
     out = {"gap_s": gap_s, "noise_rate_hz": noise_rate, "spin_error": spin_error, "pulses": int(len(sub))}
-    for name, start in (("clean", dict(p)), ("wrong spin", {**p, "sdot_deg_s": p["sdot_deg_s"] * (1 + spin_error)})):
-        res = sq.track_tape(sub, cfg, FREE, sq.FilterSettings(clutter_test=clutter_test), initializer=init_sub,
-                            initial=(start, cov, info["sources"], info["counts"]), inflate=100.0)
+    starts = (("clean", dict(p)), ("wrong spin", {**p, "sdot_deg_s": p["sdot_deg_s"] * (1 + spin_error)}))
+    runs = [(name, sq.track_tape, start) for name, start in starts]
+    runs += [("scan " + name, sf.track_tape_scan, start) for name, start in starts]
+    for name, engine, start in runs:
+        res = engine(sub, cfg, FREE, sq.FilterSettings(clutter_test=clutter_test), initializer=init_sub,
+                     initial=(start, cov, info["sources"], info["counts"]), inflate=100.0)
         e = np.array([_d(k, res.parameters[k], truth[k]) for k in FREE])
         sig = np.sqrt(np.diag(res.covariance))
         out[name] = {"nees": float(e @ np.linalg.solve(res.covariance, e)), "max_abs_err_sigma": float(np.max(np.abs(e / sig))),
@@ -272,15 +277,16 @@ def filterpy_peer(sp, tape, cfg, initial, alpha=None):
             "updates": len(jobs)}
 
 
-def scan_speed(seed=7, repeats=3, n_sets=(4, 8)):
+def scan_speed(seed=7, repeats=10, n_sets=(4, 8)):
     """The whole-tape scan engine: pulses per second (best of ``repeats`` after a warm-up for the jit
-    compilations; wall clock, and the process's CPU time alongside, since the 2-core machine is shared),
-    association and sky directions included, initialisation excluded (``initial=`` from set 1's batch
-    solution, its sources and detection counts); the per-pulse engine timed in the same run (best of 1 after
-    its warm-up) and the load average at the time; its agreement with the per-pulse engine on the same tape:
-    max |scan - per-pulse| / sigma over the free parameters and the rows associated differently. The timed
-    region ends with :func:`track_tape_scan`'s result; its Update records are created when first read
-    (:class:`filters.scan_filter.LazyUpdates`): ``pulses_per_s_records`` includes creating them."""
+    compilations, and the median; wall clock, and the process's CPU time alongside, since the 2-core machine
+    is shared), association and sky directions included, initialisation excluded (``initial=`` from set 1's
+    batch solution, its sources and detection counts); the per-pulse engine timed in the same run (best of 1
+    after its warm-up) and the load average at the time; its agreement with the per-pulse engine on the same
+    tape: max |scan - per-pulse| / sigma over the free parameters and the rows associated differently. The
+    timed region ends with :func:`track_tape_scan`'s result; its Update records and its history are built
+    when first read (:class:`filters.scan_filter.LazyUpdates`, :class:`filters.sequential.LazyHistory`):
+    ``pulses_per_s_records`` includes building both."""
     from filters import scan_filter as sf
     from filters import sequential as sq
 
@@ -300,18 +306,22 @@ def scan_speed(seed=7, repeats=3, n_sets=(4, 8)):
             per_pulse = n_p / (time.perf_counter() - t0)
             sf.track_tape_scan(tape, cfg, FREE, settings, initial=initial)          # warm-up (jit)
             best = best_cpu = best_rec = np.inf
+            walls = []
             for _ in range(repeats):
                 t0, c0 = time.perf_counter(), time.process_time()
                 res = sf.track_tape_scan(tape, cfg, FREE, settings, initial=initial)
                 t1, c1 = time.perf_counter(), time.process_time()
                 len(res.updates[:1])                                                 # the Update records
+                len(res.history["P_post"])                                           # and the history
                 best_rec = min(best_rec, time.perf_counter() - t0)
                 best, best_cpu = min(best, t1 - t0), min(best_cpu, c1 - c0)
+                walls.append(t1 - t0)
             sig = ref.sigma()
             diff = max(abs(_d(k, res.parameters[k], ref.parameters[k])) / sig[k] for k in FREE)
             rows_ref = {u.row for u in ref.updates}
             rows_scan = {u.row for u in res.updates}
             out[(ns, kind)] = {"pulses": n_p, "pulses_per_s": n_p / best, "pulses_per_s_cpu": n_p / best_cpu,
+                               "pulses_per_s_median": n_p / float(np.median(walls)),
                                "pulses_per_s_records": n_p / best_rec, "per_pulse_pulses_per_s": per_pulse,
                                "load_average": os.getloadavg()[0], "updates": len(res.updates),
                                "updates_per_s": len(res.updates) / best, "max_diff_sigma": diff,
@@ -337,8 +347,9 @@ def main():
     print("speed", {k: v for k, v in sp.items() if not k.endswith("_tracker")})
     print("filterpy peer", {k: v for k, v in peer.items() if k != "scan"})
     for (ns, kind), r in peer["scan"].items():
-        print(f"scan engine {kind} {ns} sets: {r['pulses_per_s']:.0f} pulses/s (CPU time {r['pulses_per_s_cpu']:.0f}, "
-              f"with the Update records {r['pulses_per_s_records']:.0f}; per-pulse engine "
+        print(f"scan engine {kind} {ns} sets: {r['pulses_per_s']:.0f} pulses/s (median {r['pulses_per_s_median']:.0f}, "
+              f"CPU time {r['pulses_per_s_cpu']:.0f}, with the Update records and the history "
+              f"{r['pulses_per_s_records']:.0f}; per-pulse engine "
               f"{r['per_pulse_pulses_per_s']:.0f}; load average {r['load_average']:.1f}; {r['pulses']} pulses, "
               f"{r['updates']} updates), vs per-pulse max {r['max_diff_sigma']:.4f} sigma, {r['rows_differ']} rows "
               f"differ; filterpy peer ratio {r['updates_per_s'] / peer['peer_updates_per_s']:.1f} x")
@@ -371,8 +382,11 @@ def bench_sequential():
     for ns in sorted({k[0] for k in peer["scan"]}):
         e, u = peer["scan"][(ns, "ekf")], peer["scan"][(ns, "ukf")]
         rows.append((f"Tracking speed, whole tape, scan engine ({ns} sets; EKF / UKF)",
-                     f"{e['pulses_per_s']:.0f} / {u['pulses_per_s']:.0f} pulses/s",
-                     f"filters.scan_filter, association and sky included, initialisation excluded; CPU time "
+                     f"{e['pulses_per_s']:.0f} / {u['pulses_per_s']:.0f} pulses/s (best of 10; median "
+                     f"{e['pulses_per_s_median']:.0f} / {u['pulses_per_s_median']:.0f})",
+                     f"filters.scan_filter, association and sky included, initialisation excluded; with the "
+                     f"Update records and the history built {e['pulses_per_s_records']:.0f} / "
+                     f"{u['pulses_per_s_records']:.0f}; CPU time "
                      f"{e['pulses_per_s_cpu']:.0f} / {u['pulses_per_s_cpu']:.0f}, per-pulse engine in the same run "
                      f"{e['per_pulse_pulses_per_s']:.0f} / {u['per_pulse_pulses_per_s']:.0f}, load average "
                      f"{e['load_average']:.1f}; vs per-pulse "
@@ -380,9 +394,13 @@ def bench_sequential():
                      f"{e['rows_differ'] + u['rows_differ']} rows associated differently; UKF vs filterpy "
                      f"{u['updates_per_s'] / peer['peer_updates_per_s']:.1f} x (updates/s)", ">= 200,000 / 50,000"))
     rb = robustness()
-    rows.append(("Robustness: 30 s gap, spin rate 0.5 % wrong, 300 noise pulses/s",
-                 f"final NEES {rb['wrong spin']['nees']:.1f} (clean start {rb['clean']['nees']:.1f}), "
-                 f"{rb['wrong spin']['divergences']} divergence(s)", "dim 7", "same accuracy"))
+    for eng, pre in (("per-pulse", ""), ("scan", "scan ")):
+        w, c_ = rb[pre + "wrong spin"], rb[pre + "clean"]
+        rows.append((f"Robustness ({eng} engine): 30 s gap, spin rate 0.5 % wrong, 300 noise pulses/s",
+                     f"final NEES {w['nees']:.1f} (clean start {c_['nees']:.1f}), sigma(s0) "
+                     f"{w['sigma_s0_arcsec']:.1f} (clean {c_['sigma_s0_arcsec']:.1f}) arcsec, {w['divergences']} "
+                     f"divergence(s) ({c_['divergences']} from the clean start), {w['updates']} updates",
+                     "dim 7", "same accuracy"))
     c = consistency(passes)
     for kind, r in c.items():
         rows.append((f"Consistency over {r['passes']} seeded passes ({kind.upper()}, 50 noise pulses/s, sddot)",
