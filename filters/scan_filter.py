@@ -754,7 +754,7 @@ class SetPass:
         if A == 0:
             out.update(x_post=np.zeros((0, n)), P_post=np.zeros((0, n, n)), x_prior=np.zeros((0, n)),
                        P_prior=np.zeros((0, n, n)), y=np.zeros(0), S=np.zeros(0), ok=np.zeros(0, dtype=bool),
-                       dx_post=np.zeros((0, n)))
+                       dx_post=np.zeros((0, n)), P_all=self.P0[None])
             return out
         x0 = self.x0
         a = 0
@@ -769,7 +769,7 @@ class SetPass:
         idx = idx_all[a:]
         keys = ("x_post", "P_post", "y", "S", "ok", "dx_post")
         if idx.size == 0:
-            out.update({k: prev[k][:a] for k in keys})
+            out.update({k: prev[k][:a] for k in keys}, P_all=prev["P_all"][:a + 1])
             return out
         m = idx.size
         tj = self.t[idx]
@@ -789,11 +789,13 @@ class SetPass:
             y, S = -nu, S_kf
         else:
             y, S = y_u, S_u
-        new = dict(x_post=x_post, P_post=P_post, y=y, S=S,
-                   ok=np.ones(m, dtype=bool) if nis_u is None else nis_u <= f.gate, dx_post=dx_post)
+        new = dict(x_post=x_post, y=y, S=S, ok=np.ones(m, dtype=bool) if nis_u is None else nis_u <= f.gate,
+                   dx_post=dx_post)
         if a:
-            new = {k: np.concatenate([prev[k][:a], new[k]]) for k in keys}
-        out.update(new)
+            new = {k: np.concatenate([prev[k][:a], v]) for k, v in new.items()}
+        # the covariances with the set's initial one first (the priors' source, :meth:`priors`), one copy
+        P_all = np.concatenate([prev["P_all"][:a + 1] if a else self.P0[None], P_post])
+        out.update(new, P_all=P_all, P_post=P_all[1:])
         return out
 
     def with_priors(self, res):
@@ -814,7 +816,7 @@ class SetPass:
         idx = res["idx"]
         m = np.searchsorted(idx, np.arange(self.N), side="left") - 1       # last association strictly before
         xs = np.concatenate([self.x0[None], res["x_post"]])
-        Ps = np.concatenate([self.P0[None], res["P_post"]])
+        Ps = res["P_all"] if "P_all" in res else np.concatenate([self.P0[None], res["P_post"]])
         ts = np.concatenate([[self.t_last], self.t[idx]])
         dt = self.t - ts[m + 1]
         return xs[m + 1], PriorCov(Ps, m + 1, np.abs(dt), self.qdiag)
