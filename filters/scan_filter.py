@@ -50,9 +50,12 @@ one pulse at a time:
    changing is exact and kept, and the set restarts after it).
 5. **Divergence** as the tracker's tests, on the set's outputs in numpy (windowed NIS every 10 updates,
    starvation, association rate); the set is cut at the first failing pulse, the segment closed and the
-   tracker's acquisition restarts on the rest of the set.
+   tracker's acquisition restarts on the rest of the set. Starvation counts the transits predicted since
+   the last update while pulses were arriving: a gap in the data (> 0.5 s without a pulse) is not one, as
+   the tracker's transit table starts anew after it.
 
-The history (priors and posteriors per update, converted from the engine's arrays; the filter's raw per-update
+The history (priors and posteriors per update, converted from the engine's arrays when first read:
+``_history_builder``, :class:`filters.sequential.LazyHistory`; the filter's raw per-update
 lists hold the per-set stacks until read, :class:`LazyRows`), ``Update`` records (NIS
 and its acceptance region; created in bulk when first read, :class:`LazyUpdates`), width models, clutter count
 and the final state land in an ordinary :class:`~filters.sequential.Filter`, so
@@ -60,7 +63,9 @@ and the final state land in an ordinary :class:`~filters.sequential.Filter`, so
 does not implement (``lookahead=False``, spin-acceleration process noise) fall back to the per-pulse engine.
 Why not one ``lax.scan`` step per pulse: on XLA:CPU a bare 7-state Joseph step costs ~3 us and the full
 association step ~20 us (per-operation dispatch inside the loop), slower than the per-pulse numpy path;
-batching the association over a set leaves the scan only the plain recursion.
+batching the association over a set leaves the scan only the plain recursion (~0.6 us a step, the kernel
+called synchronously, :mod:`models.jaxconfig`). The residual gradients stay in numpy: jitted by XLA:CPU the
+same closed form is 1.3-3x slower (its sine and cosine). docs/performance.md has the time budget.
 """
 from __future__ import annotations
 
