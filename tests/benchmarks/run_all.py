@@ -33,17 +33,28 @@ def best_of(fn, repeats=5):
 
 
 def bench_catalog():
+    from models import catalog
     from models.catalog import load_bright_stars
+
+    def from_disk():                      # a new process: the .npz cache, not this process's memo
+        catalog._MEMO.clear()
+        return load_bright_stars(4.0)
 
     with tempfile.TemporaryDirectory() as cache:
         os.environ["SPINTRACK_CACHE"] = cache
+        catalog._MEMO.clear()
         t0 = time.perf_counter()
         stars = load_bright_stars(4.0)
         first = time.perf_counter() - t0
-        best, median = best_of(lambda: load_bright_stars(4.0), 10)
+        best, median = best_of(from_disk, 10)
+        best_m, median_m = best_of(lambda: load_bright_stars(4.0), 10)
     os.environ.pop("SPINTRACK_CACHE", None)
+    catalog._MEMO.clear()
     return [("Catalog load, first use (parse hip2.dat, build cache)", f"{first:.3f} s", f"{len(stars)} stars V <= 4.0", "-"),
-            ("Catalog load after first use", f"{best * 1e3:.1f} ms (median {median * 1e3:.1f})", f"{len(stars)} stars", "< 0.5 s")]
+            ("Catalog load after first use (a new process: the .npz cache)",
+             f"{best * 1e3:.1f} ms (median {median * 1e3:.1f})", f"{len(stars)} stars", "< 0.5 s"),
+            ("Catalog load again in the same process (memo)", f"{best_m * 1e6:.0f} us (median {median_m * 1e6:.0f})",
+             f"{len(stars)} stars", "-")]
 
 
 def bench_simulation():
