@@ -455,7 +455,8 @@ class SetPass:
     update and ``S``); given the priors, every association follows (:meth:`associate`).
     """
 
-    def __init__(self, f, x0, P0, t_last, t, cand, qfix, t_ref, free_cols, lin_fn, wstat=None, wnoise=None):
+    def __init__(self, f, x0, P0, t_last, t, cand, qfix, t_ref, free_cols, lin_fn, wstat=None, wnoise=None,
+                 reach_guess=None):
         self.f = f
         self.wstat = f._wstat if wstat is None else wstat
         self.wnoise = f._wnoise if wnoise is None else wnoise
@@ -477,25 +478,36 @@ class SetPass:
         # which only shrinks within a set; 5 sqrt(S0) bounds how far the prediction moves meanwhile). A pulse
         # left without a candidate (a quarter of them: clutter far from every transit) fails every round's
         # window as it would with its nearest one: noise, its first association empty
+        # (``reach_guess``, e.g. the previous set's largest reach: the other candidates within it are linearised
+        # in the same call as the nearest ones, and only those beyond it that the reach keeps in a second)
         ar = np.arange(N)
         k0 = cand["k0"]
         near = cand["valid"][ar, k0]
         rows = np.flatnonzero(near)
+        gap = np.abs(cand["tpred"] - t[:, None])
+        done = np.zeros((N, K), dtype=bool)
+        self.reach_max = 0.0
         if rows.size:
-            r0, J0 = self._linearise_pairs(rows, k0[rows], x0)            # every lin_x is x0 here
-            self.r[rows, k0[rows]], self.J[rows, k0[rows]] = r0, J0
+            pi, pk = np.zeros(0, dtype=np.int64), np.zeros(0, dtype=np.int64)
+            if reach_guess is not None:
+                early = cand["valid"] & (gap <= reach_guess)
+                early[ar, k0] = False
+                pi, pk = np.nonzero(early)
+            ri, rk = np.concatenate([rows, pi]), np.concatenate([k0[rows], pk])
+            r0, J0 = self._linearise_pairs(ri, rk, x0)                  # every lin_x is x0 here
+            self.r[ri, rk], self.J[ri, rk] = r0, J0
+            done[ri, rk] = True
+            J0 = J0[:rows.size]
             # J (P0 + diag(q) dt) J^T
             S0 = np.sum((J0 @ P0) * J0, axis=1) + (J0 * J0) @ self.qdiag * np.abs(t[rows] - t_last) + f.R
             w0 = np.maximum(f.settings.window_min_s, 6.0 * np.sqrt(S0))
             reach = np.zeros(N)
             reach[rows] = 1.2 * w0 + 5.0 * np.sqrt(S0)
-            gap = np.abs(cand["tpred"] - t[:, None])
+            self.reach_max = float(reach.max())
             cand["valid"] = cand["valid"] & (gap <= reach[:, None])
         else:
             cand["valid"] = cand["valid"] & False
-        other = cand["valid"].copy()
-        other[ar, k0] = False
-        i, k = np.nonzero(other)
+        i, k = np.nonzero(cand["valid"] & ~done)
         if i.size:
             self.r[i, k], self.J[i, k] = self._linearise_pairs(i, k, x0)
         self.lw = None
@@ -1077,7 +1089,9 @@ class _Run:
             sub = {k: v[rng] for k, v in cand.items()}
             if n_c:
                 sub.update(per_source)
-            sp = SetPass(f, x, P, t_last, tp_all[rng], sub, qfix, t_ref, free_cols, linearise, wstat, wnoise)
+            sp = SetPass(f, x, P, t_last, tp_all[rng], sub, qfix, t_ref, free_cols, linearise, wstat, wnoise,
+                         reach_guess=getattr(self, "reach_guess", None))
+            self.reach_guess = sp.reach_max
             res, win, kb, first_clutter, settled, p_stable = self._one_pass(sp, ncl, ukf, n_c, group[rng], L)
             n_sub = N - s0
             if settled:
