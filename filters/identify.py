@@ -51,7 +51,8 @@ from itertools import combinations
 
 import numpy as np
 
-from models.frames import H_matrix, axis_to_ra_dec, slit_rho_deg, well_conditioned_frame, xi_from_axis
+from models.frames import H_matrix, axis_to_ra_dec, well_conditioned_frame, xi_from_axis
+from models.sensors.slit_scanner import slit_phase_deg  # noqa: F401  (the closed form; also filters.identify's API)
 
 # Table 3-II parameters (seconds unless stated)
 MAXWD_S = 1000e-6          # maximum width of a star pulse
@@ -102,50 +103,6 @@ class Identification:
 # --------------------------------------------------------------------------
 # Geometry: crossing azimuths about the spin axis (closed form)
 # --------------------------------------------------------------------------
-
-def slit_phase_deg(z_deg, sigma_deg, gamma_deg, epsilon_deg, optical_offset_deg, field_halfwidth_deg,
-                   egress_offset=0.0):
-    """Body-frame azimuth phi_j = a - s (deg) at which a source at co-latitude
-    ``z_deg`` lies on slit j, for the root nearest the optical axis.
-
-    Same closed form as :meth:`SlitScanner.crossing_azimuths_deg` (Chapter 3
-    I.A: ``A cos(phi) + B sin(phi) + C = 0``), with ``C + egress_offset`` for
-    the Moon's trailing edge (``n_j . S = -offset``). Returns ``(phi (N,3),
-    off_axis_deg (N,3), visible (N,3))``. The transit happens at spin azimuth
-    ``s = a - phi_j`` with ``a`` the source's azimuth in S3.
-    """
-    z = np.radians(np.atleast_1d(np.asarray(z_deg, dtype=float)))[:, None]
-    sigma = np.radians(sigma_deg)
-    g, e0 = float(gamma_deg), float(epsilon_deg)
-    rho = np.radians(np.array([e0 + g, e0, e0 - g]))[None, :]   # slit_rho_deg in numpy (no jax dispatch)
-    sz, cz = np.sin(z), np.cos(z)
-    A = -np.sin(rho) * np.cos(sigma) * sz
-    B = np.cos(rho) * sz
-    C = np.sin(rho) * np.sin(sigma) * cz + np.asarray(egress_offset, dtype=float).reshape(-1, 1)
-    amp = np.hypot(A, B)
-    ratio = -C / np.where(amp > 0, amp, 1.0)
-    solvable = np.abs(ratio) <= 1.0
-    base = np.arctan2(B, A)
-    delta = np.arccos(np.clip(ratio, -1.0, 1.0))
-    d = np.radians(optical_offset_deg)
-    # optical axis in S4: cos(d) k5 - sin(d) i5 of the centre slit frame B(sigma, epsilon)
-    e = np.radians(epsilon_deg)
-    cs, ss, ce, se = np.cos(sigma), np.sin(sigma), np.cos(e), np.sin(e)
-    row0 = np.array([ce * cs, se, -ce * ss])
-    row2 = np.array([ss, 0.0, cs])
-    axis = np.cos(d) * row2 - np.sin(d) * row0
-    best_phi = np.zeros_like(A)
-    best_cos = np.full_like(A, -2.0)
-    for sign in (1.0, -1.0):
-        phi = base + sign * delta
-        cosang = sz * np.cos(phi) * axis[0] + sz * np.sin(phi) * axis[1] + cz * axis[2]
-        better = cosang > best_cos
-        best_phi = np.where(better, phi, best_phi)
-        best_cos = np.where(better, cosang, best_cos)
-    off_axis = np.degrees(np.arccos(np.clip(best_cos, -1.0, 1.0)))
-    visible = solvable & (off_axis <= field_halfwidth_deg)
-    return np.degrees(best_phi), off_axis, visible
-
 
 @dataclass(frozen=True)
 class Geometry:

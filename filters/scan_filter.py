@@ -16,7 +16,7 @@ one pulse at a time:
    :data:`ONE_NODE_S` share one node at mid-span: the aberration moves by at most ``2.1 arcsec (2 pi /
    86400 s) 60 s = 0.009 arcsec`` (15 ns of transit time at 637 deg/s) from it.
 3. **Candidates** per set from the estimate at its start: the closed-form crossing azimuths of the fixed
-   axis (:func:`crossing_azimuths_deg`, numpy) and the inverted cubic azimuth; per pulse the
+   axis (:meth:`SlitScanner.crossing_azimuths_deg`, numpy) and the inverted cubic azimuth; per pulse the
    :data:`K_CANDIDATES` nearest transits (``searchsorted``), kept if they can enter the pulse's window.
    Each candidate's batch residual ``r = g / (dg/dt)`` and its gradient are linearised once per set at the
    set's first state (GENTIME, :mod:`filters.sequential`): closed-form chain rule in numpy
@@ -146,52 +146,12 @@ def set_directions(sky: "sq.Sky", keep: np.ndarray, set_times: dict) -> dict:
 
 
 # ------------------------------------------------------------------ candidate transits
-def crossing_azimuths_deg(sensor, params: dict, directions: np.ndarray):
-    """:meth:`SlitScanner.crossing_azimuths_deg` in numpy (the same closed form, without jax's per-operation
-    dispatch): ``(s_deg (N, 3), visible (N, 3))``, the spin azimuth at which each source crosses each slit
-    (root nearest the optical axis) and whether it is inside the field."""
-    d = math.pi / 180.0
-    x1, x2 = float(params["xi1_deg"]) * d, float(params["xi2_deg"]) * d
-    c1, s1, c2, s2 = math.cos(x1), math.sin(x1), math.cos(x2), math.sin(x2)
-    H = np.array([[c2, s1 * s2, -c1 * s2], [0.0, c1, s1], [s2, -s1 * c2, c1 * c2]])
-    u = np.atleast_2d(directions) @ H.T
-    z = np.arccos(np.clip(u[:, 2], -1.0, 1.0))[:, None]
-    a = np.arctan2(u[:, 1], u[:, 0])[:, None]
-    sg = float(params["sigma_deg"]) * d
-    g, e = float(params["gamma_deg"]), float(params["epsilon_deg"])
-    rho = np.radians(np.array([e + g, e, e - g]))[None, :]
-    A = -np.sin(rho) * math.cos(sg) * np.sin(z)
-    B = np.cos(rho) * np.sin(z)
-    C = np.sin(rho) * math.sin(sg) * np.cos(z)
-    amp = np.hypot(A, B)
-    ratio = -C / np.where(amp > 0, amp, 1.0)
-    solvable = np.abs(ratio) <= 1.0
-    base = np.arctan2(B, A)
-    delta = np.arccos(np.clip(ratio, -1.0, 1.0))
-    # optical axis in S4 (slit_scanner.optical_axis_s4): cos(off) B2[2] - sin(off) B2[0], B2 = B(sigma, eps)
-    er = e * d
-    cs, ss, cr, sr = math.cos(sg), math.sin(sg), math.cos(er), math.sin(er)
-    off = math.radians(sensor.optical_axis_offset_deg)
-    axis = math.cos(off) * np.array([ss, 0.0, cs]) - math.sin(off) * np.array([cr * cs, sr, -cr * ss])
-    best_phi = np.zeros_like(A)
-    best_cos = np.full_like(A, -2.0)
-    for sign in (1.0, -1.0):
-        phi = base + sign * delta
-        cosang = np.sin(z) * np.cos(phi) * axis[0] + np.sin(z) * np.sin(phi) * axis[1] + np.cos(z) * axis[2]
-        better = cosang > best_cos
-        best_phi = np.where(better, phi, best_phi)
-        best_cos = np.where(better, cosang, best_cos)
-    off_axis = np.degrees(np.arccos(np.clip(best_cos, -1.0, 1.0)))
-    s = np.degrees(a - best_phi) % 360.0
-    return s, solvable & (off_axis <= sensor.field_halfwidth_deg)
-
-
 def predict_candidates(sensor, params: dict, chain: np.ndarray, directions: np.ndarray, tau_a: float,
                        tau_b: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Predicted transits ``(tau, source, slit)`` (tau relative to the chain's reference time, sorted)
     of every visible (source, slit) in ``[tau_a, tau_b]``: closed-form crossing azimuths of the fixed
     axis plus ``360 k``, times by Newton on the cubic azimuth ``chain`` (4 terms about the reference)."""
-    s_cross, visible = crossing_azimuths_deg(sensor, params, directions)
+    s_cross, _, visible = sensor.crossing_azimuths_deg(params, directions)
     rows, cols = np.nonzero(visible)
     if rows.size == 0:
         z = np.zeros(0, dtype=np.int64)

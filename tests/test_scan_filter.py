@@ -131,8 +131,10 @@ def test_vectorised_pieces_match_references():
     Lr = np.linalg.cholesky(M)
     err = np.max(np.abs(sf.cholesky_lower(M) - Lr)) / np.max(np.abs(Lr))
     assert err < 1e-12, f"cholesky_lower: {err:.2e}"
-    # numpy crossing azimuths against the scanner's own (jax) closed form
-    from models.sensors.slit_scanner import SlitScanner
+    # the numpy closed-form crossing azimuths (the scan engine's candidates) against the jax frames: at each
+    # visible crossing the slit constraint n_j . (R(s) H S) vanishes and the off-axis angle is the optical axis's
+    from models.frames import H_matrix, R_matrix
+    from models.sensors.slit_scanner import SlitScanner, optical_axis_s4, slit_normals_s4
 
     cfg = load_config(CONFIG)
     s = cfg.sensor
@@ -142,12 +144,19 @@ def test_vectorised_pieces_match_references():
          "epsilon_deg": 0.3}
     d = rng.normal(size=(300, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
-    s_ref, _, vis_ref = sensor.crossing_azimuths_deg(p, d)
-    s_np, vis = sf.crossing_azimuths_deg(sensor, p, d)
-    assert np.array_equal(vis, vis_ref), "visibility differs"
+    s_np, off_np, vis = sensor.crossing_azimuths_deg(p, d)
     assert vis.any(), "no visible crossing in the sample"
-    diff = np.max(np.abs(sq.wrap180(s_np - s_ref))[vis])
-    assert diff < 1e-9, f"crossing azimuths differ by {diff:.2e} deg"
+    normals = np.asarray(slit_normals_s4(p["gamma_deg"], p["sigma_deg"], p["epsilon_deg"]))
+    axis = np.asarray(optical_axis_s4(p["sigma_deg"], p["epsilon_deg"], sensor.optical_axis_offset_deg))
+    H = np.asarray(H_matrix(p["xi1_deg"], p["xi2_deg"]))
+    g_max = off_err = 0.0
+    for i, j in zip(*np.nonzero(vis)):
+        body = np.asarray(R_matrix(s_np[i, j])) @ H @ d[i]
+        g_max = max(g_max, abs(float(normals[j] @ body)))
+        off_err = max(off_err, abs(float(np.degrees(np.arccos(np.clip(body @ axis, -1, 1)))) - off_np[i, j]))
+    assert g_max < 1e-12, f"slit constraint at the crossing azimuths {g_max:.2e}"
+    assert off_err < 1e-9, f"off-axis angle differs by {off_err:.2e} deg"
+    assert np.all(off_np[vis] <= sensor.field_halfwidth_deg)
 
 
 def test_track_cli_engines_agree(runs, tmp_path):

@@ -35,7 +35,7 @@ from functools import lru_cache
 import numpy as np
 
 from models.attitude import FixedAxis
-from models.frames import B_matrix, H_matrix, R_matrix, slit_rho_deg
+from models.frames import B_matrix, R_matrix, slit_rho_deg
 from models.jaxconfig import jax, jnp
 from models.sensors.base import solve_events
 
@@ -61,6 +61,52 @@ def optical_axis_s4(sigma_deg, epsilon_deg, offset_deg):
     B2 = B_matrix(sigma_deg, epsilon_deg)
     d = jnp.radians(offset_deg)
     return jnp.cos(d) * B2[2] - jnp.sin(d) * B2[0]
+
+
+def slit_phase_deg(z_deg, sigma_deg, gamma_deg, epsilon_deg, optical_offset_deg, field_halfwidth_deg,
+                   egress_offset=0.0):
+    """Body-frame azimuth phi_j = a - s (deg) at which a source at co-latitude
+    ``z_deg`` lies on slit j, for the root nearest the optical axis.
+
+    The closed form of Chapter 3 I.A (``A cos(phi) + B sin(phi) + C = 0``, see
+    :meth:`SlitScanner.crossing_azimuths_deg`), in numpy (no jax dispatch: the
+    identification, the scan engine and the simulator call it per data set),
+    with ``C + egress_offset`` for
+    the Moon's trailing edge (``n_j . S = -offset``). Returns ``(phi (N,3),
+    off_axis_deg (N,3), visible (N,3))``. The transit happens at spin azimuth
+    ``s = a - phi_j`` with ``a`` the source's azimuth in S3.
+    """
+    z = np.radians(np.atleast_1d(np.asarray(z_deg, dtype=float)))[:, None]
+    sigma = np.radians(sigma_deg)
+    g, e0 = float(gamma_deg), float(epsilon_deg)
+    rho = np.radians(np.array([e0 + g, e0, e0 - g]))[None, :]   # slit_rho_deg in numpy (no jax dispatch)
+    sz, cz = np.sin(z), np.cos(z)
+    A = -np.sin(rho) * np.cos(sigma) * sz
+    B = np.cos(rho) * sz
+    C = np.sin(rho) * np.sin(sigma) * cz + np.asarray(egress_offset, dtype=float).reshape(-1, 1)
+    amp = np.hypot(A, B)
+    ratio = -C / np.where(amp > 0, amp, 1.0)
+    solvable = np.abs(ratio) <= 1.0
+    base = np.arctan2(B, A)
+    delta = np.arccos(np.clip(ratio, -1.0, 1.0))
+    d = np.radians(optical_offset_deg)
+    # optical axis in S4: cos(d) k5 - sin(d) i5 of the centre slit frame B(sigma, epsilon)
+    e = np.radians(epsilon_deg)
+    cs, ss, ce, se = np.cos(sigma), np.sin(sigma), np.cos(e), np.sin(e)
+    row0 = np.array([ce * cs, se, -ce * ss])
+    row2 = np.array([ss, 0.0, cs])
+    axis = np.cos(d) * row2 - np.sin(d) * row0
+    best_phi = np.zeros_like(A)
+    best_cos = np.full_like(A, -2.0)
+    for sign in (1.0, -1.0):
+        phi = base + sign * delta
+        cosang = sz * np.cos(phi) * axis[0] + sz * np.sin(phi) * axis[1] + cz * axis[2]
+        better = cosang > best_cos
+        best_phi = np.where(better, phi, best_phi)
+        best_cos = np.where(better, cosang, best_cos)
+    off_axis = np.degrees(np.arccos(np.clip(best_cos, -1.0, 1.0)))
+    visible = solvable & (off_axis <= field_halfwidth_deg)
+    return np.degrees(best_phi), off_axis, visible
 
 
 @lru_cache(maxsize=None)
@@ -124,34 +170,17 @@ class SlitScanner:
         B = cos(rho) sin z, C = sin(rho) sin(sigma) cos z.
         """
         directions = np.atleast_2d(np.asarray(directions, dtype=float))
-        H = np.asarray(H_matrix(float(params["xi1_deg"]), float(params["xi2_deg"])))
+        d = np.pi / 180.0
+        x1, x2 = float(params["xi1_deg"]) * d, float(params["xi2_deg"]) * d
+        c1, s1, c2, s2 = np.cos(x1), np.sin(x1), np.cos(x2), np.sin(x2)
+        H = np.array([[c2, s1 * s2, -c1 * s2], [0.0, c1, s1], [s2, -s1 * c2, c1 * c2]])    # H_matrix, numpy
         u = directions @ H.T
-        z = np.arccos(np.clip(u[:, 2], -1.0, 1.0))[:, None]
-        a = np.arctan2(u[:, 1], u[:, 0])[:, None]
-        sigma = np.radians(float(params["sigma_deg"]))
-        rho = np.radians(np.asarray(slit_rho_deg(float(params["gamma_deg"]), float(params["epsilon_deg"]))))[None, :]
-        A = -np.sin(rho) * np.cos(sigma) * np.sin(z)
-        B = np.cos(rho) * np.sin(z)
-        C = np.sin(rho) * np.sin(sigma) * np.cos(z)
-        amp = np.hypot(A, B)
-        ratio = -C / np.where(amp > 0, amp, 1.0)
-        solvable = np.abs(ratio) <= 1.0
-        base = np.arctan2(B, A)
-        delta = np.arccos(np.clip(ratio, -1.0, 1.0))
-        axis = np.asarray(optical_axis_s4(float(params["sigma_deg"]), float(params["epsilon_deg"]),
-                                          self.optical_axis_offset_deg))
-        best_phi = np.zeros_like(A)
-        best_cos = np.full_like(A, -2.0)
-        for sign in (1.0, -1.0):
-            phi = base + sign * delta
-            body = np.stack([np.sin(z) * np.cos(phi), np.sin(z) * np.sin(phi), np.cos(z) * np.ones_like(phi)], -1)
-            cosang = body @ axis
-            better = cosang > best_cos
-            best_phi = np.where(better, phi, best_phi)
-            best_cos = np.where(better, cosang, best_cos)
-        off_axis = np.degrees(np.arccos(np.clip(best_cos, -1.0, 1.0)))
-        s = np.degrees(a - best_phi) % 360.0
-        visible = solvable & (off_axis <= self.field_halfwidth_deg)
+        z = np.degrees(np.arccos(np.clip(u[:, 2], -1.0, 1.0)))
+        a = np.degrees(np.arctan2(u[:, 1], u[:, 0]))[:, None]
+        phi, off_axis, visible = slit_phase_deg(z, float(params["sigma_deg"]), float(params["gamma_deg"]),
+                                                float(params["epsilon_deg"]), self.optical_axis_offset_deg,
+                                                self.field_halfwidth_deg)
+        s = (a - phi) % 360.0
         return s, off_axis, visible
 
     def predict_transits(self, params, directions, t_start: float, t_end: float, model=FixedAxis,
