@@ -496,12 +496,10 @@ class SetPass:
         """The per-pair copies (residual, gradient, linearisation point, gradient products) of every valid pair,
         or of the pairs ``v`` only."""
         if v is None:
-            self.r_v = self.r[self.pr, self.pk]
-            self.J_v = self.J[self.pr, self.pk]
-            self.lin_v = self.lin_x[self.pr]
-            self.JJ_v = outer_flat(self.J_v)
-            self.JJq_v = (self.J_v * self.J_v) @ self.qdiag
-            return
+            V, n = self.pr.size, self.n
+            self.r_v, self.J_v, self.lin_v = np.empty(V), np.empty((V, n)), np.empty((V, n))
+            self.JJ_v, self.JJq_v = np.empty((V, n * n)), np.empty(V)
+            v = slice(None)
         i, k = self.pr[v], self.pk[v]
         self.r_v[v] = self.r[i, k]
         J = self.J[i, k]
@@ -943,6 +941,7 @@ class _Run:
         self.run_start = np.concatenate([[0], brk]).astype(int)
         self.run_end = np.concatenate([brk, [n]]).astype(int)
         self.dirs = None
+        self.reach_guess = None             # the last set's largest candidate reach (SetPass)
 
     def run_of(self, i):
         j = int(np.searchsorted(self.run_start, i, side="right")) - 1
@@ -1050,7 +1049,7 @@ class _Run:
             if n_c:
                 sub.update(per_source)
             sp = SetPass(f, x, P, t_last, tp_all[rng], sub, qfix, t_ref, free_cols, linearise, wstat, wnoise,
-                         reach_guess=getattr(self, "reach_guess", None))
+                         reach_guess=self.reach_guess)
             self.reach_guess = sp.reach_max
             res, win, kb, first_clutter, settled, p_stable = self._one_pass(sp, ncl, ukf, n_c, group[rng], L)
             n_sub = N - s0
@@ -1322,6 +1321,9 @@ class _Run:
         s = f.settings
         W = s.divergence_window
         first = []
+        # the time the pulses last resumed after a gap in the data (> 0.5 s without a pulse), at each pulse
+        prev_t = np.concatenate([[tr._last_pulse_t], tp_all[:-1]])
+        resumed = np.maximum.accumulate(np.where(tp_all - prev_t > 0.5, tp_all, -np.inf))
         # windowed NIS, every 10 updates once W are in
         n0 = len(f.updates)
         nis = out["y"] ** 2 / out["S"]
@@ -1351,8 +1353,6 @@ class _Run:
             # the transits predicted since the last update while pulses were arriving: not those of a gap in the
             # data (> 0.5 s without a pulse, the rate check's rule; the tracker's transit table starts anew after
             # one), which no filter could have seen
-            prev_t = np.concatenate([[tr._last_pulse_t], tp_all[:-1]])
-            resumed = np.maximum.accumulate(np.where(tp_all - prev_t > 0.5, tp_all, -np.inf))
             since = np.maximum(last[cand], resumed[cand] - 0.01)
             passed = np.searchsorted(tpred, tp_all[cand]) - np.searchsorted(tpred, since, side="right")
             hit = np.flatnonzero(passed >= 10)
@@ -1369,9 +1369,7 @@ class _Run:
                 order_t = all_t if np.all(all_t[1:] >= all_t[:-1]) else np.sort(all_t)
                 start_t = tr.segments[-1].start_t
                 # the tracker's checks (once a second, after a gap of > 0.5 s the window restarts), vectorised
-                prev_t = np.concatenate([[tr._last_pulse_t], tp_all[:-1]])
-                since = np.maximum(np.maximum.accumulate(np.where(tp_all - prev_t > 0.5, tp_all, -np.inf)),
-                                   tr._rate_since)
+                since = np.maximum(resumed, tr._rate_since)
                 # the pulses at which the tracker checks: the first at least 1 s after the last check
                 nxt = _first_at_least(tp_all, tp_all, 1.0)
                 i = int(_first_at_least(tp_all, np.array([tr._rate_checked]), 1.0)[0])
