@@ -33,8 +33,8 @@ from typing import Mapping
 
 import numpy as np
 
-from models.frames import H_matrix, R1_matrix, R_matrix, spin_axis
-from models.jaxconfig import jnp
+from spintrack.models.frames import H_matrix, R1_matrix, R_matrix, spin_axis
+from spintrack.models.jaxconfig import jnp
 
 
 class FixedAxis:
@@ -130,7 +130,7 @@ def fixed_axis_in_frame(params: Mapping, rotation) -> dict:
     origin shifts by a constant (``R(s') H(xi') = R(s) H(xi) rotation^T``),
     rates are unchanged. Use it to go between ICRF and mean-of-date.
     """
-    from models.frames import xi_from_axis
+    from spintrack.models.frames import xi_from_axis
 
     rotation = np.asarray(rotation, dtype=float)
     H_old = np.asarray(H_matrix(float(params["xi1_deg"]), float(params["xi2_deg"])))

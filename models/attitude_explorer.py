@@ -25,7 +25,7 @@ The matrix (components in S4 of a vector given in S1) is::
     phi(t)  = phi0 + phidot t,  theta        nutation: k4 cones about p
     roll(t) = roll0 + roll_amp sin(roll_phase + roll_rate t)   about i4
 
-With theta = roll = 0 and xidot = 0 it is :class:`models.attitude.FixedAxis`
+With theta = roll = 0 and xidot = 0 it is :class:`spintrack.models.attitude.FixedAxis`
 with a linear azimuth, and the telescope axis is Moore's
 ``o = A o1 = cos(wt) x1 + sin(wt) x2`` with x1 = i3, x2 = j3, x3 = k3 = p.
 Precession rates are in deg/day (t in seconds); the speed of p on the sky
@@ -41,8 +41,8 @@ from typing import Mapping
 
 import numpy as np
 
-from models.frames import H_matrix, R1_matrix, R_matrix, spin_axis, xi_from_axis
-from models.jaxconfig import jnp
+from spintrack.models.frames import H_matrix, R1_matrix, R_matrix, spin_axis, xi_from_axis
+from spintrack.models.jaxconfig import jnp
 
 DAY_S = 86400.0
 RPM_TO_DEG_S = 6.0
@@ -124,7 +124,7 @@ def explorer_params(ra_deg: float, dec_deg: float, precession_deg_day: float = 0
     (xi1 cos xi2, xi2) plane (0 = increasing xi1). ``extra`` sets any other
     parameter (nutation_deg, roll_amplitude_deg, ...). 10 rpm = 60 deg/s.
     """
-    from models.frames import ra_dec_to_axis
+    from spintrack.models.frames import ra_dec_to_axis
 
     xi1, xi2 = xi_from_axis(ra_dec_to_axis(ra_deg, dec_deg))
     d = np.radians(precession_direction_deg)

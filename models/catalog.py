@@ -56,14 +56,14 @@ B-V 0.009)::
 
 Loading is cached: the first call parses ``hip2.dat`` (about 1 s) and writes the
 stars down to ``CACHE_DEPTH_MAG`` (or the requested limit, if fainter) to an
-``.npz`` file in :func:`models.paths.cache_dir`; later calls read it in a few
+``.npz`` file in :func:`spintrack.models.paths.cache_dir`; later calls read it in a few
 milliseconds. The cache is keyed on the source file's resolved path, size and
 modification time and on ``CACHE_FORMAT``, so a changed source file is
 re-parsed automatically.
 
 Example::
 
-    >>> from models.catalog import load_bright_stars, star_name
+    >>> from spintrack.models.catalog import load_bright_stars, star_name
     >>> stars = load_bright_stars(4.0)
     >>> i = stars.index_of(32349)
     >>> star_name(32349), round(float(stars.b_v[i]), 3)
@@ -83,7 +83,7 @@ from pathlib import Path
 
 import numpy as np
 
-from models.paths import cache_dir, data_dir
+from spintrack.models.paths import cache_dir, data_dir
 
 # J1991.25 as a TT Julian date: J2000.0 (2451545.0) - 8.75 * 365.25 d.
 HIP2_EPOCH_JD_TT = 2448349.0625
@@ -213,7 +213,7 @@ def fit_colour_term() -> tuple[np.ndarray, float]:
     SAO magnitude instead would fold the SAO-Johnson differences (0.0-0.35
     mag) into the colour term.
     """
-    from models.seed_tables import load_table
+    from spintrack.models.seed_tables import load_table
 
     c1 = load_table("C-I")
     c2 = load_table("C-II")
@@ -351,9 +351,9 @@ def parse_hip2(path, magnitude_limit: float) -> dict[str, np.ndarray]:
 
     The 0.2 margin covers the largest V - Hp of the Bessell table (+0.066),
     so no star with V <= magnitude_limit is lost. Raises
-    :class:`filters.errors.InputError` on a malformed file.
+    :class:`spintrack.models.errors.InputError` on a malformed file.
     """
-    from filters.errors import InputError
+    from spintrack.models.errors import InputError
 
     path = Path(path)
     lines = path.read_bytes().splitlines()
@@ -414,7 +414,7 @@ def _read_cache(cache: Path, key: dict, magnitude_limit: float):
 
 
 def _write_cache(cache: Path, key: dict, depth_mag: float, raw: dict) -> None:
-    from filters.atomic import atomic_write
+    from spintrack.models.atomic import atomic_write
 
     buffer = io.BytesIO()
     np.savez(buffer, meta=np.array(json.dumps({"key": key, "depth_mag": depth_mag})), **raw)

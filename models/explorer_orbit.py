@@ -7,7 +7,7 @@ Earth's apparent size). Inclination 28.8 deg is Explorer XI's actual one
 (launched 1961-04-27 from Cape Canaveral; not in the seed).
 
 Positions come from Moore's Appendix I mean elements with J2 secular rates
-(:mod:`models.orbit.mean_elements`) when that module is available; otherwise
+(:mod:`spintrack.models.orbit.mean_elements`) when that module is available; otherwise
 from a plain Keplerian ellipse (same formulas, no secular rates), the
 stand-in :func:`kepler_position_km`. :func:`position_km` hides the choice.
 
@@ -75,7 +75,7 @@ def kepler_position_km(orbit: Orbit, t_s):
 
 
 def _mean_elements_position(orbit: Orbit, t_s):
-    from models.orbit import mean_elements as me
+    from spintrack.models.orbit import mean_elements as me
 
     el = me.from_j2(orbit.a_km, orbit.e, np.radians(orbit.inclination_deg), np.radians(orbit.raan_deg),
                     np.radians(orbit.argp_deg), np.radians(orbit.mean_anomaly_deg))

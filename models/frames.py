@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from models.jaxconfig import jnp
+from spintrack.models.jaxconfig import jnp
 
 DEG = np.pi / 180.0
 

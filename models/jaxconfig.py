@@ -2,12 +2,12 @@
 
 Every module of spintrack that needs jax imports it from here::
 
-    from models.jaxconfig import jax, jnp
+    from spintrack.models.jaxconfig import jax, jnp
 
 so that ``jax_enable_x64`` is set before the first jax array is made.
 
 Compiled kernels are also kept in jax's persistent compilation cache under
-:func:`models.paths.cache_dir` (``jax/``), so a fresh process (a CLI run, a
+:func:`spintrack.models.paths.cache_dir` (``jax/``), so a fresh process (a CLI run, a
 test's subprocess) does not compile the sensor models again: a cold
 ``spintrack simulate explorer11`` falls from ~37 s to ~10 s on a loaded
 2-core machine. ``SPINTRACK_JAX_CACHE=0`` turns it off. jax keys the cache
@@ -32,7 +32,7 @@ if os.environ.get("SPINTRACK_JAX_ASYNC", "0") != "1":
 
 if os.environ.get("SPINTRACK_JAX_CACHE", "1") != "0":
     try:
-        from models.paths import cache_dir
+        from spintrack.models.paths import cache_dir
 
         jax.config.update("jax_compilation_cache_dir", str(cache_dir() / "jax"))
         jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)

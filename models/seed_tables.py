@@ -20,7 +20,7 @@ becomes NaN: "not printed"); otherwise ``str``.
 
 Example::
 
-    >>> from models.seed_tables import load_table
+    >>> from spintrack.models.seed_tables import load_table
     >>> t = load_table("3-VII")
     >>> row = t[t["day"] == 249][0]
     >>> float(row["sdddot_deg_s3"]), bool(row["gamma_fixed"])
@@ -35,8 +35,8 @@ from pathlib import Path
 
 import numpy as np
 
-from filters.errors import InputError
-from models.paths import data_dir
+from spintrack.models.errors import InputError
+from spintrack.models.paths import data_dir
 
 _INT = re.compile(r"^[+-]?\d+$")
 _META = re.compile(r"^# ?([A-Za-z_][\w-]*):(?:\s+|$)(.*)$")
@@ -180,7 +180,7 @@ def load_table(name: str) -> np.ndarray:
 
     ``name`` as for :func:`table_path`. Numeric columns are float64 (NaN where
     nothing is printed) or int64, flag columns bool, text columns unicode.
-    Malformed files raise :class:`filters.errors.InputError`.
+    Malformed files raise :class:`spintrack.models.errors.InputError`.
     """
     path = table_path(name)
     meta, header, rows = _read(path)

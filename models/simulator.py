@@ -4,7 +4,7 @@ What a tape of the ATS-III star scanner holds, made from the truth:
 
 * every catalog star, planet and the Moon inside the 30 deg field crosses
   the three slits once per scan (Newton to << 1 ns on the transit
-  constraint of :mod:`models.sensors.slit_scanner`);
+  constraint of :mod:`spintrack.models.sensors.slit_scanner`);
 * each crossing is detected with a probability falling with its instrument
   magnitude plus the vignetting penalty at its off-axis angle
   (:class:`DetectionModel`; outer slits cross farther from the axis, so they
@@ -27,9 +27,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from models.attitude import FixedAxis, fixed_axis_in_frame
-from models.frames import H_matrix
-from models.sensors.slit_scanner import SlitScanner
+from spintrack.models.attitude import FixedAxis, fixed_axis_in_frame
+from spintrack.models.frames import H_matrix
+from spintrack.models.sensors.slit_scanner import SlitScanner
 
 MOON_GLARE_MARGIN_DEG = 5.0   # Moon light off the sunshield just before it enters the field (Chapter 2 B)
 PLANET_COLOUR_B_V = {"venus": 0.82, "mars": 1.36, "jupiter": 0.87, "mercury": 0.93, "saturn": 1.04}
@@ -139,8 +139,8 @@ def truth_parameters_icrf(scenario: Scenario, epoch_time=None) -> dict:
     """The scenario's attitude re-expressed in the ICRF (formats.md default)."""
     if scenario.attitude_frame == "ICRF":
         return dict(scenario.attitude)
-    from models.ephemeris import mean_of_date_rotation
-    from models.timescales import time_from_utc
+    from spintrack.models.ephemeris import mean_of_date_rotation
+    from spintrack.models.timescales import time_from_utc
 
     epoch_time = epoch_time if epoch_time is not None else time_from_utc(scenario.epoch)
     P = np.asarray(mean_of_date_rotation(epoch_time))  # ICRS -> mean of date
@@ -163,9 +163,9 @@ def simulate(scenario: Scenario, seed: int, progress=None) -> Simulation:
 
     ``progress`` is an optional callable ``progress(done_sets, total_sets)``.
     """
-    from models import catalog as catalog_mod
-    from models import ephemeris as eph
-    from models.timescales import time_from_utc
+    from spintrack.models import catalog as catalog_mod
+    from spintrack.models import ephemeris as eph
+    from spintrack.models.timescales import time_from_utc
 
     rng = np.random.default_rng(seed)
     sensor = scenario.sensor
@@ -265,7 +265,7 @@ def simulate(scenario: Scenario, seed: int, progress=None) -> Simulation:
             s_lo = float(FixedAxis.azimuth_deg(params, t0))
             s_hi = float(FixedAxis.azimuth_deg(params, t1))
             ks = np.arange(np.ceil((s_lo - s_sun) / 360.0), np.floor((s_hi - s_sun) / 360.0) + 1)
-            from models.sensors.slit_scanner import _invert_azimuth
+            from spintrack.models.sensors.slit_scanner import _invert_azimuth
 
             t_sun_true = _invert_azimuth(FixedAxis, params, s_sun + 360.0 * ks, t0, t1)
             t_sun_true = t_sun_true[(t_sun_true >= t0) & (t_sun_true <= t1)]
@@ -318,7 +318,7 @@ def simulate(scenario: Scenario, seed: int, progress=None) -> Simulation:
 
 
 def _with_ra_dec(params: dict) -> dict:
-    from models.frames import axis_to_ra_dec
+    from spintrack.models.frames import axis_to_ra_dec
 
     out = {k: float(v) for k, v in params.items()}
     ra, dec = axis_to_ra_dec(FixedAxis.spin_axis(params))
@@ -353,8 +353,8 @@ def _merge_conflicts(pulses: dict) -> dict:
 def _moon_pulses(scenario: Scenario, params, set_number, t0, t1, rng):
     """Trailing-edge egress pulses of the Moon, direction and radius updated
     at each transit (its apparent motion from GEO is ~1.6 deg/h)."""
-    from models import ephemeris as eph
-    from models.timescales import time_from_utc
+    from spintrack.models import ephemeris as eph
+    from spintrack.models.timescales import time_from_utc
 
     sensor = scenario.sensor
     mid = np.array([0.5 * (t0 + t1)])
@@ -370,8 +370,8 @@ def _moon_pulses(scenario: Scenario, params, set_number, t0, t1, rng):
     if tr["t"].size == 0:
         return None
     # refine: the Moon's direction at each predicted egress, then re-solve
-    from models.sensors.base import solve_events
-    from models.sensors.slit_scanner import slit_constraint
+    from spintrack.models.sensors.base import solve_events
+    from spintrack.models.sensors.slit_scanner import slit_constraint
 
     for _ in range(2):
         times = time_from_utc(scenario.epoch, tr["t"])

@@ -12,11 +12,11 @@ times of the two horizon crossings (``earth_in``, ``earth_out``), time of
 solar transit and its amplitude (``sun``).
 
 The geometry is not re-derived here: spikes and edges come from
-:meth:`models.sensors.sun_sensor.SunSensor.predict_transits` and
-:meth:`models.sensors.earth_sensor.EarthSensor.predict_transits` (which
+:meth:`spintrack.models.sensors.sun_sensor.SunSensor.predict_transits` and
+:meth:`spintrack.models.sensors.earth_sensor.EarthSensor.predict_transits` (which
 decides when the field sees sunlit Earth and whether an edge is a horizon
-or a terminator), the attitude from :class:`models.attitude_explorer.ExplorerSpin`,
-the orbit from :func:`models.explorer_orbit.position_km` (Appendix I
+or a terminator), the attitude from :class:`spintrack.models.attitude_explorer.ExplorerSpin`,
+the orbit from :func:`spintrack.models.explorer_orbit.position_km` (Appendix I
 mean elements with J2 rates) and the Sun from DE421 (skyfield, offline),
 seen from the spacecraft at the middle of each data set (it moves 0.04
 deg/hour, << the 0.12 deg of a 2 ms timing error at 60 deg/s).
@@ -57,10 +57,10 @@ from dataclasses import asdict, dataclass, field
 
 import numpy as np
 
-from models.attitude_explorer import ExplorerSpin, explorer_params, precession_rate_deg_day
-from models.explorer_orbit import EARTH_RADIUS_KM, Orbit, position_km
-from models.sensors.earth_sensor import HORIZON, TERMINATOR, EarthSensor
-from models.sensors.sun_sensor import SunSensor
+from spintrack.models.attitude_explorer import ExplorerSpin, explorer_params, precession_rate_deg_day
+from spintrack.models.explorer_orbit import EARTH_RADIUS_KM, Orbit, position_km
+from spintrack.models.sensors.earth_sensor import HORIZON, TERMINATOR, EarthSensor
+from spintrack.models.sensors.sun_sensor import SunSensor
 
 EVENT_SUN, EVENT_HORIZON, EVENT_TERMINATOR = "Sun", "Earth horizon", "Earth terminator"
 EVENT_OF_CHANNEL = {HORIZON: EVENT_HORIZON, TERMINATOR: EVENT_TERMINATOR}
@@ -76,7 +76,7 @@ class ExplorerScenario:
     epoch, moving ``precession_deg_day`` on the sky in the direction
     ``precession_direction_deg`` (0 = increasing xi1), flat spin at
     ``spin_rpm`` with spin angle ``s0_deg`` at the epoch; optional nutation and
-    roll terms as in :class:`models.attitude_explorer.ExplorerSpin`.
+    roll terms as in :class:`spintrack.models.attitude_explorer.ExplorerSpin`.
     """
 
     name: str
@@ -107,7 +107,7 @@ class ExplorerScenario:
     sun_fan_length_deg: float = 120.0
     sun_fan_width_deg: float = 10.0
     earth_field_radius_deg: float = 5.0
-    # sun-sensor calibration truth (models.sensors.sun_sensor)
+    # sun-sensor calibration truth (spintrack.models.sensors.sun_sensor)
     sun_gain: float = 1.0
     sun_gain_drift_per_day: float = -0.02
     sun_cal_exponent: float = 1.0
@@ -179,8 +179,8 @@ class ExplorerSimulation:
 
 def sun_direction(epoch: str, t_s: float, orbit: Orbit) -> np.ndarray:
     """(3,) apparent Sun unit vector (GCRS) from the spacecraft at ``t_s`` (DE421)."""
-    from models import ephemeris as eph
-    from models.timescales import time_from_utc
+    from spintrack.models import ephemeris as eph
+    from spintrack.models.timescales import time_from_utc
 
     pos = position_km(orbit, np.array([float(t_s)]))
     unit, _ = eph.apparent_body("sun", time_from_utc(epoch, np.array([float(t_s)])), pos)
@@ -203,7 +203,7 @@ def orbit_interpolators(orbit: Orbit, windows, step_s: float = 2.0, extra_times=
     """Per data set, ``earth_vectors(t) -> (N, 3)`` (Earth radii) for the earth sensor.
 
     The orbit is sampled every ``step_s`` over each set (one
-    :func:`models.explorer_orbit.position_km` call for all sets and for
+    :func:`spintrack.models.explorer_orbit.position_km` call for all sets and for
     ``extra_times``) and interpolated by a cubic spline: its error, about
     h^4 |r^(4)| / 384 with |r^(4)| ~ n^4 a ~ 1e-8 km/s^4, is ~4e-10 km, while
     it spares the mean elements inside every Newton pass of the edge solver.
@@ -273,8 +273,8 @@ def simulate_explorer(scenario: ExplorerScenario, seed: int, progress=None) -> E
 
     ``progress`` is an optional callable ``progress(done_sets, total_sets)``.
     """
-    from models import ephemeris as eph
-    from models.timescales import time_from_utc
+    from spintrack.models import ephemeris as eph
+    from spintrack.models.timescales import time_from_utc
 
     rng = np.random.default_rng(seed)
     params = scenario.params()
@@ -369,7 +369,7 @@ def simulate_explorer(scenario: ExplorerScenario, seed: int, progress=None) -> E
 
 
 def _truth(scenario: ExplorerScenario, params: dict, seed: int, set_info: list, counts: dict) -> dict:
-    from models.frames import axis_to_ra_dec
+    from spintrack.models.frames import axis_to_ra_dec
 
     parameters = dict(params)
     ra, dec = axis_to_ra_dec(ExplorerSpin.spin_axis(params))

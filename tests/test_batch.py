@@ -7,21 +7,23 @@ function (peer). The A/C inertia ratio is tested in tests/test_slit_scanner.py.
 """
 import dataclasses
 import json
+import math
 
 import numpy as np
 import pytest
 from scipy.stats import chi2, truncnorm
 
-from filters import batch
-from filters.cli import main, simulation_to_tape
-from filters.config import load_config
-from filters.scenarios import load_scenario
-from filters.solution import PARAMETER_KEYS, read_solution
-from models.attitude import FixedAxis, Precessional
-from models.frames import H_matrix
-from models.paths import data_dir
-from models.sensors.slit_scanner import SlitScanner
-from models.simulator import simulate
+from spintrack.filters.estimation import batch
+from spintrack.filters.cli.command import main
+from spintrack.filters.io.simulation import simulation_to_tape
+from spintrack.filters.io.config import load_config
+from spintrack.filters.io.scenarios import load_scenario
+from spintrack.filters.io.solution import PARAMETER_KEYS, read_solution
+from spintrack.models.attitude import FixedAxis, Precessional
+from spintrack.models.frames import H_matrix
+from spintrack.models.paths import data_dir
+from spintrack.models.sensors.slit_scanner import SlitScanner
+from spintrack.models.simulator import simulate
 
 CONFIG = data_dir() / "sensors" / "ats3-scns.toml"
 SCAT4 = ["xi1_deg", "xi2_deg", "s0_deg", "sdot_deg_s"]
@@ -209,12 +211,19 @@ def test_agrees_with_scipy_least_squares(day269):
     fun, jac, x0, labels = batch.residual_function(obs, start, NINE)
     peer = least_squares(fun, x0, jac=jac, method="lm", x_scale="jac", xtol=1e-15, ftol=1e-15, gtol=1e-15)
     ours = batch.solve(obs, start, NINE, reject_k=None)
-    # relative to the value, or to the parameter's own sigma where the value is smaller (sddot over one
-    # 14 s set is 0 +- 7e-4 deg/s^2: 1e-9 of its value would be below float64 round-off of the fit)
+    x_ours = np.array([ours.parameters[k] for k in labels])
+    # both at the minimum: our sum of squares no larger than scipy's beyond the round-off of the sum
+    cost_ours, cost_peer = float(np.sum(fun(x_ours) ** 2)), float(np.sum(fun(peer.x) ** 2))
+    assert cost_ours <= cost_peer * (1.0 + 1e-12), (cost_ours, cost_peer)
+    # in units of each parameter's sigma: a step of d sigma changes chi-square by d^2, and chi-square
+    # (~N = 892 here) is computed to ~N eps sqrt(N) ~ 6e-12, so no minimiser can place the minimum better
+    # than d ~ sqrt(6e-12) ~ 2.4e-6 sigma; 1e-5 sigma leaves a factor 4 (scipy 1.17's LM stops ~1e-6 away)
+    n = len(obs)
+    floor = math.sqrt(n * np.finfo(float).eps * math.sqrt(n))
     for i, k in enumerate(labels):
         d = _diff(k, ours.parameters[k], peer.x[i])
-        rel = abs(d) / max(abs(peer.x[i]), ours.sigma[k])
-        assert rel < 1e-9, f"{k}: ours {ours.parameters[k]!r}, scipy {peer.x[i]!r}, relative {rel:.1e}"
+        assert abs(d) < 4.0 * floor * ours.sigma[k], f"{k}: ours {ours.parameters[k]!r}, scipy {peer.x[i]!r}, " \
+                                                     f"{abs(d) / ours.sigma[k]:.1e} sigma"
 
 
 def test_joint_solution_shares_axis_and_refers_sets_to_epoch():
@@ -238,8 +247,8 @@ def test_joint_solution_shares_axis_and_refers_sets_to_epoch():
 
 
 def test_mean_of_date_frame_matches_rotated_truth(day269):
-    from models.ephemeris import mean_of_date_rotation
-    from models.timescales import time_from_utc
+    from spintrack.models.ephemeris import mean_of_date_rotation
+    from spintrack.models.timescales import time_from_utc
 
     _, sim, tape, obs = day269
     P = mean_of_date_rotation(time_from_utc(tape.epoch))

@@ -1,4 +1,4 @@
-"""Bright-star catalogue (models.catalog) against the seed's printed tables.
+"""Bright-star catalogue (spintrack.models.catalog) against the seed's printed tables.
 
 References: seed 001 (NASA CR-105920) Figure 2-3 (eight regularly detected
 stars, SAO magnitudes), Table C-I (Tonantzintla B and B-V of 32 stars),
@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from filters.errors import InputError
-from models import catalog as cat
-from models.seed_tables import load_table
+from spintrack.models.errors import InputError
+from spintrack.models import catalog as cat
+from spintrack.models.seed_tables import load_table
 
 J1968_7_TT = 2451545.0 + (1968.7 - 2000.0) * 365.25  # 1968.7 as a TT JD
 
@@ -248,7 +248,7 @@ def test_skyfield_star_matches_directions(bright, jd_tt, tol_mas):
     """skyfield astrometric position seen from the barycentre = directions_icrs."""
     from skyfield.positionlib import Barycentric
 
-    from models.timescales import timescale
+    from spintrack.models.timescales import timescale
 
     t = timescale().tt_jd(jd_tt)
     xyz = Barycentric(np.zeros(3), np.zeros(3), t=t).observe(cat.to_skyfield_stars(bright)).position.au

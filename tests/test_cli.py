@@ -9,17 +9,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from filters.cli import main
-from filters.config import load_config, parse_config
-from filters.errors import InputError
-from filters.tape import read_tape
-from models.paths import data_dir
+from spintrack.filters.cli.command import main
+from spintrack.filters.io.config import load_config, parse_config
+from spintrack.models.errors import InputError
+from spintrack.filters.io.tape import read_tape
+from spintrack.models.paths import data_dir
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 def test_help_is_fast_and_does_not_import_jax():
-    code = ("import sys, time; t = time.perf_counter(); from filters.cli import main; "
+    code = ("import sys, time; t = time.perf_counter(); from spintrack.filters.cli.command import main; "
             "import contextlib, io\n"
             "with contextlib.redirect_stdout(io.StringIO()): rc = main(['--help'])\n"
             "print(rc, 'jax' in sys.modules, 'skyfield' in sys.modules, time.perf_counter() - t)")

@@ -1,10 +1,10 @@
 """docs/cli-reference.md is generated from the parser and must not drift
-(regenerate: ``python -m filters.cli_reference > docs/cli-reference.md``)."""
+(regenerate: ``python -m spintrack.filters.cli.reference > docs/cli-reference.md``)."""
 import subprocess
 import sys
 from pathlib import Path
 
-from filters.cli_reference import reference_markdown
+from spintrack.filters.cli.reference import reference_markdown
 
 DOC = Path(__file__).resolve().parents[1] / "docs" / "cli-reference.md"
 
@@ -13,12 +13,12 @@ def test_committed_reference_equals_generated():
     committed = DOC.read_text(encoding="utf-8")
     generated = reference_markdown()
     assert committed == generated, ("docs/cli-reference.md differs from the parser; regenerate with "
-                                    "python -m filters.cli_reference > docs/cli-reference.md")
+                                    "python -m spintrack.filters.cli.reference > docs/cli-reference.md")
 
 
 def test_reference_lists_every_command_and_option():
-    from filters.cli import _parser
-    from filters.cli_reference import _subparsers
+    from spintrack.filters.cli.command import _parser
+    from spintrack.filters.cli.reference import _subparsers
 
     text = reference_markdown()
     subs = _subparsers(_parser())
@@ -30,6 +30,6 @@ def test_reference_lists_every_command_and_option():
 
 
 def test_module_entry_point_writes_the_page():
-    out = subprocess.run([sys.executable, "-m", "filters.cli_reference"], capture_output=True, text=True, check=True,
+    out = subprocess.run([sys.executable, "-m", "spintrack.filters.cli.reference"], capture_output=True, text=True, check=True,
                          env={"COLUMNS": "40", "PATH": "/usr/bin:/bin"})
     assert out.stdout == reference_markdown()

@@ -1,9 +1,9 @@
-"""Consistency statistics (filters/consistency.py) against independent references."""
+"""Consistency statistics (filters/estimation/consistency.py) against independent references."""
 import numpy as np
 from scipy.integrate import quad
 from scipy.stats import chi2
 
-from filters.consistency import gated_mean_bounds95, mean_bounds95, truncated_chi2_moments
+from spintrack.filters.estimation.consistency import gated_mean_bounds95, mean_bounds95, truncated_chi2_moments
 
 
 def test_truncated_chi2_moments_match_quadrature():

@@ -13,8 +13,8 @@ import numpy as np
 import pytest
 from skyfield.api import Star
 
-from models import ephemeris as E
-from models.timescales import tai_minus_utc_s, time_from_utc, timescale, utc_iso
+from spintrack.models import ephemeris as E
+from spintrack.models.timescales import tai_minus_utc_s, time_from_utc, timescale, utc_iso
 
 ARCSEC = 180.0 / np.pi * 3600.0
 C_KM_S = 299792.458

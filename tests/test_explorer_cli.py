@@ -14,9 +14,9 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from filters.cli import main
-from models.frames import angular_separation_deg, ra_dec_to_axis
-from models.paths import data_dir
+from spintrack.filters.cli.command import main
+from spintrack.models.frames import angular_separation_deg, ra_dec_to_axis
+from spintrack.models.paths import data_dir
 
 CONFIG = str(data_dir() / "sensors" / "explorer11.toml")
 FREE = "xi1_deg,xi2_deg,xi1dot_deg_day,xi2dot_deg_day,s0_deg,sdot_deg_s"
@@ -75,11 +75,11 @@ def test_residual_roll_confirmed_or_rejected_by_the_data(roll_deg):
     first rotations vote for the reflected axis: the rival axes' base fits pick the true one."""
     import dataclasses
 
-    from filters import sun_earth_observations as seo
-    from filters.config import load_config
-    from filters.scenarios import load_scenario
-    from filters.tape import Tape
-    from models.simulator_explorer import simulate_explorer
+    from spintrack.filters.explorer import observations as seo
+    from spintrack.filters.io.config import load_config
+    from spintrack.filters.io.scenarios import load_scenario
+    from spintrack.filters.io.tape import Tape
+    from spintrack.models.simulator_explorer import simulate_explorer
 
     sc = dataclasses.replace(load_scenario("explorer11"), n_sets=12, roll_deg=roll_deg)
     sim = simulate_explorer(sc, 4)
@@ -94,6 +94,6 @@ def test_residual_roll_confirmed_or_rejected_by_the_data(roll_deg):
     if roll_deg:
         assert abs(est) > 3.0 * sig, (est, sig)
     truth_axis = ra_dec_to_axis(sim.truth["parameters"]["ra_deg"], sim.truth["parameters"]["dec_deg"])
-    from models.attitude_explorer import ExplorerSpin
+    from spintrack.models.attitude_explorer import ExplorerSpin
 
     assert float(angular_separation_deg(ExplorerSpin.spin_axis(sol.parameters), truth_axis)) < 1.0

@@ -1,7 +1,7 @@
-"""CCSDS messages (issue 8): what ``filters.export`` writes re-reads, with
+"""CCSDS messages (issue 8): what ``spintrack.filters.io.ccsds`` writes re-reads, with
 ``ccsds-ndm-py``'s own parser, to the same numbers; the SPIN angles agree
 with an independent construction (the CCSDS 3-1-3 frame rotation built with
-scipy against the body frame R(s) H(xi1, xi2) of models.frames); the
+scipy against the body frame R(s) H(xi1, xi2) of spintrack.models.frames); the
 covariance companion matches analytic propagation."""
 import json
 import math
@@ -12,10 +12,10 @@ from scipy.spatial.transform import Rotation
 
 ccsds_ndm = pytest.importorskip("ccsds_ndm")
 
-from filters import export  # noqa: E402
-from filters.cli import main  # noqa: E402
-from filters.solution import minimal_document, write_solution  # noqa: E402
-from models.frames import H_matrix, R_matrix, axis_to_ra_dec, spin_axis  # noqa: E402
+from spintrack.filters.io import ccsds as export  # noqa: E402
+from spintrack.filters.cli.command import main  # noqa: E402
+from spintrack.filters.io.solution import minimal_document, write_solution  # noqa: E402
+from spintrack.models.frames import H_matrix, R_matrix, axis_to_ra_dec, spin_axis  # noqa: E402
 
 EPOCH = "1968-09-25T02:55:26.000000Z"
 
@@ -46,7 +46,7 @@ def test_aem_reads_back_same_axis_and_angles(tmp_path, xi):
     written = export.spin_states(doc["parameters"], t)
     assert np.array_equal(states, written), f"max difference {np.max(np.abs(states - written)):.3e}"
     # independent: the CCSDS SPIN 3-1-3 frame rotation Z(alpha+90) X(90-delta) Z(phi) gives
-    # body axes (columns of the active matrix) equal to the rows of R(s) H of models.frames
+    # body axes (columns of the active matrix) equal to the rows of R(s) H of spintrack.models.frames
     p = doc["parameters"]
     s = p["s0_deg"] + p["sdot_deg_s"] * t + p["sddot_deg_s2"] * t ** 2 / 2
     body = np.einsum("nij,jk->nik", np.asarray(R_matrix(s)), np.asarray(H_matrix(*xi)))
@@ -127,10 +127,10 @@ def test_export_cli_aem_and_errors(tmp_path, capsys):
 
 def test_solve_writes_aem_that_reads_back(tmp_path):
     """``spintrack solve --aem``: the AEM re-reads to the solution's spin axis and angle."""
-    from filters import export
-    from filters.cli import main
-    from filters.tape import read_tape
-    from models.paths import data_dir
+    from spintrack.filters.io import ccsds as export
+    from spintrack.filters.cli.command import main
+    from spintrack.filters.io.tape import read_tape
+    from spintrack.models.paths import data_dir
 
     tape, truth = tmp_path / "t.csv", tmp_path / "t.json"
     assert main(["simulate", "ats3-day269", "--seed", "4", "--sets", "1", "--quiet", "--out", str(tape),
@@ -149,9 +149,9 @@ def test_solve_writes_aem_that_reads_back(tmp_path):
 
 def test_track_writes_aem_that_reads_back(tmp_path):
     """``spintrack track --aem``: the AEM re-reads to the filter's final estimate."""
-    from filters import export
-    from filters.cli import main
-    from models.paths import data_dir
+    from spintrack.filters.io import ccsds as export
+    from spintrack.filters.cli.command import main
+    from spintrack.models.paths import data_dir
 
     tape = tmp_path / "t.csv"
     assert main(["simulate", "ats3-day269", "--seed", "3", "--sets", "2", "--quiet", "--out", str(tape)]) == 0

@@ -3,9 +3,8 @@ analytic identities."""
 import numpy as np
 import pytest
 
-from models.frames import (B_matrix, H_matrix, R_matrix, angular_separation_deg, axis_to_ra_dec,
-                           ra_dec_to_axis, spin_axis, well_conditioned_frame, xi_from_axis)
-from models.seed_tables import load_table
+from spintrack.models.frames import (B_matrix, H_matrix, R_matrix, angular_separation_deg, axis_to_ra_dec, ra_dec_to_axis, spin_axis, well_conditioned_frame, xi_from_axis)
+from spintrack.models.seed_tables import load_table
 
 # The printed xi are rounded to 0.001 deg (3-VII) or 0.00001 deg (3-VI): a
 # rounding of 0.0005 deg moves the axis by up to 0.0005*sqrt(2) deg = 2.5 arcsec.

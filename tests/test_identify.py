@@ -7,16 +7,16 @@ import os
 import numpy as np
 import pytest
 
-from filters.cli import main, simulation_to_tape
-from filters.config import load_config
-from filters.identify import (Geometry, Peak, _component_posteriors, detect_peaks, estimate_period, find_triplets,
-                              identify_tape, likelihood_labels, refine_period)
-from filters.scenarios import load_scenario
-from filters.tape import write_tape
-from models.frames import ra_dec_to_axis
-from models.paths import data_dir
-from models.sensors.slit_scanner import SlitScanner
-from models.simulator import simulate
+from spintrack.filters.cli.command import main
+from spintrack.filters.io.simulation import simulation_to_tape
+from spintrack.filters.io.config import load_config
+from spintrack.filters.identify.scat import (Geometry, Peak, _component_posteriors, detect_peaks, estimate_period, find_triplets, identify_tape, likelihood_labels, refine_period)
+from spintrack.filters.io.scenarios import load_scenario
+from spintrack.filters.io.tape import write_tape
+from spintrack.models.frames import ra_dec_to_axis
+from spintrack.models.paths import data_dir
+from spintrack.models.sensors.slit_scanner import SlitScanner
+from spintrack.models.simulator import simulate
 
 def _sim(name, seed, **changes):
     sc = dataclasses.replace(load_scenario(name), n_sets=1, **changes)
@@ -229,7 +229,7 @@ def test_too_few_stars_is_not_identified(day269):
     # the command says why, exits 1 and writes no labels file
     import tempfile
 
-    from filters.cli import main
+    from spintrack.filters.cli.command import main
 
     with tempfile.TemporaryDirectory() as d:
         path = f"{d}/few.csv"

@@ -2,7 +2,7 @@
 
 Independent references: a Moon displaced by a *known* correction (a
 constant offset folded into DE421's Chebyshev coefficients and checked
-with :func:`models.orbit.measurements.moon_egress_constraint`; an orbit
+with :func:`spintrack.models.orbit.measurements.moon_egress_constraint`; an orbit
 correction checked by integrating the Moon's equations with scipy), exact
 recovery without noise, and the estimation error against the reported
 covariance with seeded 5 us noise.
@@ -10,26 +10,26 @@ covariance with seeded 5 us noise.
 To stay fast the spacecraft here rides the geostationary point (an
 Earth-fixed point at -47 deg; skyfield, no propagation: its positions are
 "known" whatever they are) and the transits come from the closed-form
-crossing geometry (:func:`filters.identify.slit_phase_deg`) refined by the
+crossing geometry (:func:`spintrack.filters.identify.scat.slit_phase_deg`) refined by the
 egress kernel with the displaced Moon.
 """
 import numpy as np
 import pytest
 from scipy import integrate, stats
 
-from filters import moon_position as MP
-from filters.identify import slit_phase_deg
-from filters.navigation import NavObservations
-from models.ephemeris import apparent_body
-from models.frames import H_matrix
-from models.jaxconfig import jnp
-from models.orbit import measurements as M
-from models.orbit.forces import GM_SUN_KM3_S2, ChebyshevTable
-from models.orbit.geostationary import geostationary_state
-from models.orbit.integrate import Trajectory
-from models.orbit.simulate_nav import ARC_1968, TABLE_4_III_FIRST, day_attitude, tdb_seconds_after
-from models.sensors.slit_scanner import SlitScanner
-from models.timescales import time_from_utc, timescale
+from spintrack.filters.navigation import moon_position as MP
+from spintrack.filters.identify.scat import slit_phase_deg
+from spintrack.filters.navigation.differential_correction import NavObservations
+from spintrack.models.ephemeris import apparent_body
+from spintrack.models.frames import H_matrix
+from spintrack.models.jaxconfig import jnp
+from spintrack.models.orbit import measurements as M
+from spintrack.models.orbit.forces import GM_SUN_KM3_S2, ChebyshevTable
+from spintrack.models.orbit.geostationary import geostationary_state
+from spintrack.models.orbit.integrate import Trajectory
+from spintrack.models.orbit.simulate_nav import ARC_1968, TABLE_4_III_FIRST, day_attitude, tdb_seconds_after
+from spintrack.models.sensors.slit_scanner import SlitScanner
+from spintrack.models.timescales import time_from_utc, timescale
 
 EPOCH_UTC = "1968-09-25T00:00:00Z"
 WINDOWS = ARC_1968[:3]
@@ -110,7 +110,7 @@ def test_offset_kernel_matches_shifted_ephemeris(setup):
     coef = np.array(tables.moon.coefficients_km)
     coef[:, 0, :] += off
     shifted = M.MoonTables(ChebyshevTable(tables.moon.t_start_s, tables.moon.segment_s, coef), tables.earth_velocity)
-    from models.orbit.integrate import interpolate_state
+    from spintrack.models.orbit.integrate import interpolate_state
 
     def h(i, dt):
         """The egress function of measurements.py (moon_apparent_jit) with the shifted tables."""
@@ -145,8 +145,8 @@ def test_moon_transition_matches_nonlinear_integration(setup):
     equations (Earth-Moon point mass + the Sun's tide along DE421) from DE421's state +- p: the
     linear map is right to the second-order remainder (|p| = 100 km, 10 m/s)."""
     epoch = setup[0]
-    from filters.moon_position import _de421_geocentric, _mu
-    from models.ephemeris import BODY_NAMES, ephemeris
+    from spintrack.filters.navigation.moon_position import _de421_geocentric, _mu
+    from spintrack.models.ephemeris import BODY_NAMES, ephemeris
 
     tau_ref, tau_end = 1.5 * 86400.0, 4.0 * 86400.0
     tr = MP.moon_transition(epoch, tau_ref, 0.0, tau_end)

@@ -2,12 +2,12 @@
 import numpy as np
 import pytest
 
-from filters.moore_direct import RotationData, rotation_data_from_events, solve_rotation, solve_rotations
-from models.attitude_explorer import ExplorerSpin, explorer_params, precession_rate_deg_day
-from models.explorer_orbit import EARTH_RADIUS_KM, Orbit, earth_vector_er
-from models.frames import angular_separation_deg, ra_dec_to_axis
-from models.sensors.earth_sensor import HORIZON, TERMINATOR, EarthSensor, apparent_radius_deg
-from models.sensors.sun_sensor import CALIBRATION_DEFAULTS, SunSensor, cos_from_amplitude
+from spintrack.filters.explorer.moore_direct import (RotationData, rotation_data_from_events, solve_rotation, solve_rotations)
+from spintrack.models.attitude_explorer import ExplorerSpin, explorer_params, precession_rate_deg_day
+from spintrack.models.explorer_orbit import EARTH_RADIUS_KM, Orbit, earth_vector_er
+from spintrack.models.frames import angular_separation_deg, ra_dec_to_axis
+from spintrack.models.sensors.earth_sensor import HORIZON, TERMINATOR, EarthSensor, apparent_radius_deg
+from spintrack.models.sensors.sun_sensor import CALIBRATION_DEFAULTS, SunSensor, cos_from_amplitude
 
 # Equatorial spin plane: p = k1, telescope o(t) = (cos s, sin s, 0), s = s0 + 60 t.
 FLAT = explorer_params(ra_deg=0.0, dec_deg=90.0, s0_deg=-100.0)
@@ -133,7 +133,7 @@ def _random_case(rng, min_sep_deg=20.0):
             break
     rho = 65.0
     half = np.degrees(np.arccos(np.cos(np.radians(rho + 5.0)) / np.sqrt(1.0 - b * b)))
-    from filters.moore_direct import separation_about_deg
+    from spintrack.filters.explorer.moore_direct import separation_about_deg
 
     sep_spin = separation_about_deg(p, s, e)
     t2 = sep_spin / 60.0

@@ -11,7 +11,7 @@ import json
 import numpy as np
 import pytest
 
-from filters.cli import main
+from spintrack.filters.cli.command import main
 
 
 @pytest.fixture(scope="module")
@@ -61,8 +61,8 @@ def test_orbit_without_truth_agrees_with_truth_labels(arc):
 
 def test_bad_tape_exits_2_with_file_and_line(tmp_path, capsys):
     """A tape row whose time is not a number: exit 2, 'file:line' on standard error, no output written."""
-    from filters.cmd_navigate import NAV_CONFIG
-    from models.orbit.simulate_nav import SLIT_DAY270
+    from spintrack.filters.cli.navigate import NAV_CONFIG
+    from spintrack.models.orbit.simulate_nav import SLIT_DAY270
 
     cfg = tmp_path / "nav-config.toml"
     cfg.write_text(NAV_CONFIG.format(sigma_us=30.0, **SLIT_DAY270))

@@ -1,7 +1,7 @@
 """Moon-egress navigation (seed 001, Ch. 4): measurement model, partials, differential correction.
 
 References independent of the code under test: skyfield's apparent Moon
-(``models.ephemeris.apparent_body``), central finite differences, the truth
+(``spintrack.models.ephemeris.apparent_body``), central finite differences, the truth
 of seeded simulations (noise-free: exact recovery; noisy: the chi-square
 distribution of the estimation error under the reported covariance).
 """
@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from filters import navigation as N
-from models import ephemeris as eph
-from models.jaxconfig import jnp
-from models.orbit import measurements as M
-from models.orbit import simulate_nav as S
-from models.orbit.integrate import interpolate_state, propagate_orbit
-from models.timescales import time_from_utc, timescale
+from spintrack.filters.navigation import differential_correction as N
+from spintrack.models import ephemeris as eph
+from spintrack.models.jaxconfig import jnp
+from spintrack.models.orbit import measurements as M
+from spintrack.models.orbit import simulate_nav as S
+from spintrack.models.orbit.integrate import interpolate_state, propagate_orbit
+from spintrack.models.timescales import time_from_utc, timescale
 
 WINDOWS = S.ARC_1968[:3]          # 25-27 Sept 1968 (Table 4-VIII)
 PERTURB = np.array([30.0, -20.0, 15.0, 1e-3, -2e-3, 1e-3])   # km, km/s

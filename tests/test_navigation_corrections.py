@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from filters import navigation as N
-from models.orbit import simulate_nav as S
-from models.timescales import time_from_utc
+from spintrack.filters.navigation import differential_correction as N
+from spintrack.models.orbit import simulate_nav as S
+from spintrack.models.timescales import time_from_utc
 
 PERTURB = np.array([30.0, -20.0, 15.0, 1e-3, -2e-3, 1e-3])   # km, km/s
 ARC_DATES = [d for d, _, _ in S.ARC_1968]
@@ -49,7 +49,7 @@ def phase_sim():
 
 def test_simulated_biases_follow_the_phase_law(phase_sim):
     sim, coef = phase_sim
-    from models.orbit.integrate import interpolate_state
+    from spintrack.models.orbit.integrate import interpolate_state
 
     epoch = time_from_utc(sim.orbit_epoch_utc)
     idx = np.arange(0, len(sim), 37)
@@ -89,7 +89,7 @@ def two_nights():
 
 def _cost(sol, obs, sim, x):
     """Weighted sum of squares at state x (the likelihood ratio against the solution's)."""
-    from models.orbit.measurements import arc_steps
+    from spintrack.models.orbit.measurements import arc_steps
 
     pr = N._Problem(obs, None, sim.force_model, sim.tables, 300.0, arc_steps(float(np.max(obs.tau_s)), 300.0),
                     False, None, None)

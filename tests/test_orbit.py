@@ -1,4 +1,4 @@
-"""models.orbit: forces, integrator + STM, probe closed form (seed 001 eqs. 18-19),
+"""spintrack.models.orbit: forces, integrator + STM, probe closed form (seed 001 eqs. 18-19),
 Moore's mean elements (seed 000 App. I) and the ATS-3 geostationary state.
 
 Every reference is independent of the code under test: scipy's Legendre
@@ -9,13 +9,13 @@ import numpy as np
 import pytest
 from scipy.special import lpmv
 
-from models.jaxconfig import jax, jnp
-from models.orbit import forces as F
-from models.orbit import geostationary as G
-from models.orbit import integrate as I
-from models.orbit import mean_elements as ME
-from models.orbit import probe as P
-from models.timescales import time_from_utc, timescale
+from spintrack.models.jaxconfig import jax, jnp
+from spintrack.models.orbit import forces as F
+from spintrack.models.orbit import geostationary as G
+from spintrack.models.orbit import integrate as I
+from spintrack.models.orbit import mean_elements as ME
+from spintrack.models.orbit import probe as P
+from spintrack.models.timescales import time_from_utc, timescale
 
 GM = F.GM_EARTH_KM3_S2
 SIDEREAL_DAY_S = 2.0 * np.pi / F.EARTH_ROTATION_RATE_RAD_S
@@ -84,7 +84,7 @@ def test_earth_rotation_advanced_in_jax_matches_skyfield(epoch):
 
 
 def test_chebyshev_sun_moon_against_skyfield(epoch):
-    from models.ephemeris import ephemeris
+    from spintrack.models.ephemeris import ephemeris
 
     eph = ephemeris()
     t = np.linspace(-3600.0, 2 * 86400.0 - 1.0, 301) + 7.3   # off the Chebyshev nodes
@@ -318,7 +318,7 @@ def test_j2_secular_rates_against_numerical_integration():
 
 def test_geostationary_drift_over_one_day(epoch, full_model):
     """Start at the idealized point 47 deg W; drift from J2, the tesserals and the Sun/Moon."""
-    from models.ephemeris import spacecraft_geostationary
+    from spintrack.models.ephemeris import spacecraft_geostationary
 
     n_steps = GEO_DAY_STEPS
     t_end = n_steps * I.GEO_STEP_S

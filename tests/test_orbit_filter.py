@@ -1,8 +1,8 @@
 """Sequential orbit + attitude EKF from star and Moon transits (issue 6; seed 001 Ch. 4).
 
 Independent references: skyfield's apparent star places; the truth of seeded simulations
-(models.orbit.simulate_nav on three Table 4-VIII nights, 25-27 Sept 1968, sets every 600 s, with
-simulated star transits); the batch differential correction (filters.navigation.solve_orbit)
+(spintrack.models.orbit.simulate_nav on three Table 4-VIII nights, 25-27 Sept 1968, sets every 600 s, with
+simulated star transits); the batch differential correction (spintrack.filters.navigation.differential_correction.solve_orbit)
 combined with the filter's prior in information form, which a linear filter without process
 noise must reproduce exactly; chi-square statistics (scipy.stats).
 """
@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from filters import navigation as N
-from filters import orbit_filter as OF
-from filters.consistency import mean_bounds95
-from models.orbit import simulate_nav as S
-from models.timescales import time_from_utc
+from spintrack.filters.navigation import differential_correction as N
+from spintrack.filters.navigation import orbit_filter as OF
+from spintrack.filters.estimation.consistency import mean_bounds95
+from spintrack.models.orbit import simulate_nav as S
+from spintrack.models.timescales import time_from_utc
 
 WINDOWS = S.ARC_1968[:3]                 # 25-27 Sept 1968 (Table 4-VIII)
 PERTURB = np.array([30.0, -20.0, 15.0, 1e-3, -2e-3, 1e-3])        # km, km/s
@@ -67,10 +67,10 @@ def test_star_direction_matches_skyfield(sim):
     """Catalogue direction + annual parallax + aberration by v_E + v vs skyfield observe().apparent()
     from the spacecraft, which also deflects the light by the Sun: 4.07 mas cot(E/2) at elongation E
     (2 GM_sun / (c^2 AU); the spacecraft's own parallax adds < 0.3 mas).  After that, < 1 mas."""
-    from models import catalog as C
-    from models import ephemeris as eph
-    from models.orbit.integrate import interpolate_state
-    from models.timescales import timescale
+    from spintrack.models import catalog as C
+    from spintrack.models import ephemeris as eph
+    from spintrack.models.orbit.integrate import interpolate_state
+    from spintrack.models.timescales import timescale
 
     stars = C.load_bright_stars(2.5)
     epoch = _epoch(sim)
@@ -178,9 +178,9 @@ def test_agrees_with_batch_solution(sim):
     the batch solution).  Each is bounded in the covariance's metric by sqrt(sum e2_i^2) / sigma_t
     (e2: the second-order term of the transit times over that error; the least-squares shift of a
     model error is a projection), measured here; plus 1e-2 for solve_orbit's 1e-3-sigma convergence."""
-    from models.jaxconfig import jnp
-    from models.orbit import measurements as M
-    from models.orbit.integrate import interpolate_state, interpolate_stm, propagate_orbit
+    from spintrack.models.jaxconfig import jnp
+    from spintrack.models.orbit import measurements as M
+    from spintrack.models.orbit.integrate import interpolate_state, interpolate_stm, propagate_orbit
 
     rng = np.random.default_rng(3)
     sigma_us = 5.0

@@ -1,7 +1,7 @@
 """Ejected-probe navigation (seed 001, Ch. 4 eqs. 5-6, 16, 18; Tables 4-IV, 4-V): simulation and 8-unknown solve.
 
 References independent of the code under test: the closed-form relative
-motion of eq. (18) (Clohessy-Wiltshire, :mod:`models.orbit.probe`) within
+motion of eq. (18) (Clohessy-Wiltshire, :mod:`spintrack.models.orbit.probe`) within
 its stated order O(rho^2 / r); central finite differences through the
 propagation; the truth of a seeded simulation (noise-free: exact recovery;
 40 us noise: chi-square of the error under the reported covariance); the
@@ -17,14 +17,14 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from filters.navigation import rsw_basis
-from models.jaxconfig import jnp
-from models.orbit import measurements as M
-from models.orbit import probe as P
-from models.orbit import simulate_probe as SP
-from models.orbit.forces import GM_EARTH_KM3_S2
-from models.orbit.integrate import interpolate_state, propagate_orbit
-from models.seed_tables import load_table, table_path
+from spintrack.filters.navigation.differential_correction import rsw_basis
+from spintrack.models.jaxconfig import jnp
+from spintrack.models.orbit import measurements as M
+from spintrack.models.orbit import probe as P
+from spintrack.models.orbit import simulate_probe as SP
+from spintrack.models.orbit.forces import GM_EARTH_KM3_S2
+from spintrack.models.orbit.integrate import interpolate_state, propagate_orbit
+from spintrack.models.seed_tables import load_table, table_path
 
 PERTURB = np.array([30.0, -20.0, 15.0, 1e-3, -2e-3, 1e-3])     # km, km/s a-priori error
 SEED = Path(__file__).resolve().parents[2] / "shared" / "seeds" / "001_bf28f4c9a2b9c5a7.txt"
@@ -172,9 +172,9 @@ def test_cli_writer_tape_and_truth_agree_with_the_simulation(sim, tmp_path):
     transits of the same seed and interval, with 40 us noise, one truth row per pulse."""
     import json
 
-    from filters.tape import read_tape
+    from spintrack.filters.io.tape import read_tape
 
-    from filters.cli import main
+    from spintrack.filters.cli.command import main
 
     assert main(["simulate-nav", "--scenario", "probe", "--table", "4-IV", "--seed", "7", "--out", str(tmp_path),
                  "--interval", "1800", "--quiet"]) == 0

@@ -12,15 +12,16 @@ import re
 import numpy as np
 import pytest
 
-from filters import batch
-from filters import report as rp
-from filters.cli import main, simulation_to_tape, truth_document, write_json
-from filters.config import load_config
-from filters.scenarios import load_scenario
-from filters.solution import solution_document, write_solution
-from filters.tape import write_tape
-from models.paths import data_dir
-from models.simulator import simulate
+from spintrack.filters.estimation import batch
+from spintrack.filters.report import report as rp
+from spintrack.filters.cli.command import main
+from spintrack.filters.io.simulation import simulation_to_tape, truth_document, write_json
+from spintrack.filters.io.config import load_config
+from spintrack.filters.io.scenarios import load_scenario
+from spintrack.filters.io.solution import solution_document, write_solution
+from spintrack.filters.io.tape import write_tape
+from spintrack.models.paths import data_dir
+from spintrack.models.simulator import simulate
 
 CONFIG = data_dir() / "sensors" / "ats3-scns.toml"
 FREE = ["xi1_deg", "xi2_deg", "s0_deg", "sdot_deg_s", "sddot_deg_s2", "sigma_deg", "epsilon_deg"]

@@ -1,6 +1,6 @@
-"""The batched whole-tape engine (filters.scan_filter) against the per-pulse filter (issue 5, speed).
+"""The batched whole-tape engine (spintrack.filters.scanner.scan_engine) against the per-pulse filter (issue 5, speed).
 
-References: the per-pulse EKF/UKF of filters.sequential on the same seeded ats3-day269 pass (the
+References: the per-pulse EKF/UKF of spintrack.filters.scanner.sequential on the same seeded ats3-day269 pass (the
 engine must take the same association decisions on > 99.5 % of the pulses, the issue's requirement, and
 land within a small fraction of a sigma of its estimates), the batch solver on the same associated pulses,
 the truth labels of the simulation (noise pulses among the updates against the Poisson bound of noise
@@ -13,15 +13,15 @@ import numpy as np
 import pytest
 from scipy.stats import poisson
 
-from filters import batch
-from filters import scan_filter as sf
-from filters import sequential as sq
-from filters.cli import simulation_to_tape
-from filters.config import load_config
-from filters.scenarios import load_scenario
-from models.attitude import FixedAxis
-from models.paths import data_dir
-from models.simulator import simulate
+from spintrack.filters.estimation import batch
+from spintrack.filters.scanner import scan_engine as sf
+from spintrack.filters.scanner import sequential as sq
+from spintrack.filters.io.simulation import simulation_to_tape
+from spintrack.filters.io.config import load_config
+from spintrack.filters.io.scenarios import load_scenario
+from spintrack.models.attitude import FixedAxis
+from spintrack.models.paths import data_dir
+from spintrack.models.simulator import simulate
 
 CONFIG = data_dir() / "sensors" / "ats3-scns.toml"
 FREE = ["xi1_deg", "xi2_deg", "s0_deg", "sdot_deg_s", "sddot_deg_s2", "sigma_deg", "epsilon_deg"]
@@ -133,8 +133,8 @@ def test_vectorised_pieces_match_references():
     assert err < 1e-12, f"cholesky_lower: {err:.2e}"
     # the numpy closed-form crossing azimuths (the scan engine's candidates) against the jax frames: at each
     # visible crossing the slit constraint n_j . (R(s) H S) vanishes and the off-axis angle is the optical axis's
-    from models.frames import H_matrix, R_matrix
-    from models.sensors.slit_scanner import SlitScanner, optical_axis_s4, slit_normals_s4
+    from spintrack.models.frames import H_matrix, R_matrix
+    from spintrack.models.sensors.slit_scanner import SlitScanner, optical_axis_s4, slit_normals_s4
 
     cfg = load_config(CONFIG)
     s = cfg.sensor
@@ -164,8 +164,9 @@ def test_track_cli_engines_agree(runs, tmp_path):
     and records the engine."""
     import json
 
-    from filters.cli import main, truth_document, write_json
-    from filters.tape import write_tape
+    from spintrack.filters.cli.command import main
+    from spintrack.filters.io.simulation import truth_document, write_json
+    from spintrack.filters.io.tape import write_tape
 
     sim, tape, cfg, _ = runs
     write_tape(tmp_path / "tape.csv", tape)
@@ -201,8 +202,8 @@ def test_no_update_outside_its_acceptance_region(runs):
 
 def test_closed_form_gradient_matches_jax():
     """The numpy residual and gradient (chain rule by hand) against jax's reverse-mode autodiff of the same
-    :func:`filters.sequential.transit_residual`, over random parameters, times, directions and slits."""
-    from models.jaxconfig import jax, jnp
+    :func:`spintrack.filters.scanner.sequential.transit_residual`, over random parameters, times, directions and slits."""
+    from spintrack.models.jaxconfig import jax, jnp
 
     rng = np.random.default_rng(5)
     M = 400
@@ -267,7 +268,7 @@ def test_fixed_point_fallback_reproduces_per_pulse(runs, monkeypatch):
 @pytest.mark.parametrize("spread_s", [100.0, 7200.0])
 def test_set_directions_against_sky(spread_s):
     """The engine's sky directions (one node for a short pass, interpolated nodes for a long one; planets at
-    each set's time) against :meth:`filters.sequential.Sky.directions` at each set's time: the module
+    each set's time) against :meth:`spintrack.filters.scanner.sequential.Sky.directions` at each set's time: the module
     docstring's bounds, 0.009 arcsec (one node over 60 s either side) and 5e-4 arcsec (interpolation), and
     the same computation for the planets (1e-6 arcsec)."""
     cfg = load_config(CONFIG)

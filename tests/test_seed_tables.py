@@ -16,9 +16,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from filters.errors import InputError
-from models import seed_tables
-from models.seed_tables import load_rows, load_table, table_metadata, table_path
+from spintrack.models.errors import InputError
+from spintrack.models import seed_tables
+from spintrack.models.seed_tables import load_rows, load_table, table_metadata, table_path
 
 MINE = ["table_2-I", "table_2-II", "table_3-III", "table_3-IV", "table_3-V", "table_3-V_sigma",
         "table_3-VI", "table_3-VII", "table_3-VIII", "table_4-II", "table_4-III", "figure_4-5",

@@ -17,15 +17,15 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from filters import batch
-from filters import sequential as sq
-from filters.cli import simulation_to_tape, truth_document, write_json
-from filters.config import load_config
-from filters.consistency import consistency_block, mean_bounds95, whiteness
-from filters.scenarios import load_scenario
-from filters.tape import write_tape
-from models.paths import data_dir
-from models.simulator import simulate
+from spintrack.filters.estimation import batch
+from spintrack.filters.scanner import sequential as sq
+from spintrack.filters.io.simulation import simulation_to_tape, truth_document, write_json
+from spintrack.filters.io.config import load_config
+from spintrack.filters.estimation.consistency import consistency_block, mean_bounds95, whiteness
+from spintrack.filters.io.scenarios import load_scenario
+from spintrack.filters.io.tape import write_tape
+from spintrack.models.paths import data_dir
+from spintrack.models.simulator import simulate
 
 CONFIG = data_dir() / "sensors" / "ats3-scns.toml"
 FREE = ["xi1_deg", "xi2_deg", "s0_deg", "sdot_deg_s", "sddot_deg_s2", "sigma_deg", "epsilon_deg"]
@@ -177,7 +177,7 @@ def test_stdin_stream_slow_writer_with_garbage(pass2, tmp_path):
     """)
     out = tmp_path / "sol.json"
     w = subprocess.Popen([sys.executable, "-c", writer], stdout=subprocess.PIPE)
-    r = subprocess.run([sys.executable, "-m", "filters.cli", "track", "-", "--config", str(CONFIG), "--out", str(out),
+    r = subprocess.run([sys.executable, "-m", "spintrack.filters.cli.command", "track", "-", "--config", str(CONFIG), "--out", str(out),
                         "--stream", "--truth", str(tmp_path / "truth.json"), "--labels-from-truth", "--free",
                         ",".join(FREE), "--axis-noise", "0"], stdin=w.stdout, capture_output=True, text=True, timeout=120)
     w.wait()
@@ -200,8 +200,8 @@ def test_gentime_kernel_and_periodic_extension_match_the_batch_model(pass2):
     """The table kernel (scalar formulas of Chapter 3 I.A under jax) against the batch solver's kernel
     (matrix model, jax autodiff) at the same rows, and a periodically extended table against
     SlitScanner.predict_transits at the same linearisation state."""
-    from models.attitude import FixedAxis
-    from models.jaxconfig import jnp
+    from spintrack.models.attitude import FixedAxis
+    from spintrack.models.jaxconfig import jnp
 
     *_, runs = pass2
     f = runs["ekf"].filter

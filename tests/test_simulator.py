@@ -6,11 +6,11 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from filters.scenarios import load_scenario
-from filters.tape_summary import moon_spacings, summarize
-from models.catalog import scns_number
-from models.seed_tables import load_table
-from models.simulator import set_windows, simulate
+from spintrack.filters.io.scenarios import load_scenario
+from spintrack.filters.report.tape_summary import moon_spacings, summarize
+from spintrack.models.catalog import scns_number
+from spintrack.models.seed_tables import load_table
+from spintrack.models.simulator import set_windows, simulate
 
 SEED = 20261212
 

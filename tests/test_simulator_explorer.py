@@ -7,14 +7,14 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from filters.cli import main
-from filters.config import load_config
-from filters.scenarios import load_scenario
-from filters.tape import read_tape
-from models.attitude_explorer import ExplorerSpin
-from models.explorer_orbit import EARTH_RADIUS_KM, position_km
-from models.paths import data_dir
-from models.simulator_explorer import EVENT_HORIZON, EVENT_SUN, EVENT_TERMINATOR, simulate_explorer
+from spintrack.filters.cli.command import main
+from spintrack.filters.io.config import load_config
+from spintrack.filters.io.scenarios import load_scenario
+from spintrack.filters.io.tape import read_tape
+from spintrack.models.attitude_explorer import ExplorerSpin
+from spintrack.models.explorer_orbit import EARTH_RADIUS_KM, position_km
+from spintrack.models.paths import data_dir
+from spintrack.models.simulator_explorer import EVENT_HORIZON, EVENT_SUN, EVENT_TERMINATOR, simulate_explorer
 
 SEED = 19610427
 P_TWO_SIDED = 1e-3          # chi-square bounds: a false alarm once in a thousand runs per check

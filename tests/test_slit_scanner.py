@@ -3,10 +3,10 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from models.attitude import FixedAxis, Precessional, fixed_axis_in_frame, inertia_ratio
-from models.frames import B_matrix, H_matrix, R_matrix, ra_dec_to_axis, slit_rho_deg, spin_axis
-from models.jaxconfig import jax, jnp
-from models.sensors.slit_scanner import SlitScanner, optical_axis_s4, slit_constraint
+from spintrack.models.attitude import FixedAxis, Precessional, fixed_axis_in_frame, inertia_ratio
+from spintrack.models.frames import B_matrix, H_matrix, R_matrix, ra_dec_to_axis, slit_rho_deg, spin_axis
+from spintrack.models.jaxconfig import jax, jnp
+from spintrack.models.sensors.slit_scanner import SlitScanner, optical_axis_s4, slit_constraint
 
 DAY269 = dict(xi1_deg=179.34523, xi2_deg=-0.80512, s0_deg=-96.22028, sdot_deg_s=636.94307,
               sddot_deg_s2=1.3682e-4, sdddot_deg_s3=2.232e-9, gamma_deg=-11.102, sigma_deg=84.20411,

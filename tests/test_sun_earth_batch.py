@@ -13,10 +13,10 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from filters.config import load_config
-from models.attitude_explorer import ExplorerSpin, explorer_params
-from models.frames import angular_separation_deg, ra_dec_to_axis, xi_from_axis
-from models.paths import data_dir
+from spintrack.filters.io.config import load_config
+from spintrack.models.attitude_explorer import ExplorerSpin, explorer_params
+from spintrack.models.frames import angular_separation_deg, ra_dec_to_axis, xi_from_axis
+from spintrack.models.paths import data_dir
 
 EPOCH = "1961-05-10T00:00:00.000000Z"
 FREE = ["xi1_deg", "xi2_deg", "s0_deg", "sdot_deg_s"]
@@ -25,11 +25,11 @@ TRUTH = explorer_params(ra_deg=100.0, dec_deg=30.0, s0_deg=10.0)
 
 def simulate_tape(truth, config, t_end_s, seed, epoch=EPOCH, chunk_s=600.0):
     """(Tape, true channel per row (-1 sun, 0 horizon, 1 terminator)) from the sensor models."""
-    from filters.sun_earth_observations import sun_units
-    from filters.tape import Tape
-    from models.explorer_orbit import earth_vector_er
-    from models.sensors.earth_sensor import EarthSensor
-    from models.sensors.sun_sensor import SunSensor
+    from spintrack.filters.explorer.observations import sun_units
+    from spintrack.filters.io.tape import Tape
+    from spintrack.models.explorer_orbit import earth_vector_er
+    from spintrack.models.sensors.earth_sensor import EarthSensor
+    from spintrack.models.sensors.sun_sensor import SunSensor
 
     orbit = config.orbit.orbit()
     s = config.sensor
@@ -62,7 +62,7 @@ def simulate_tape(truth, config, t_end_s, seed, epoch=EPOCH, chunk_s=600.0):
 
 @pytest.fixture(scope="module")
 def case():
-    from filters import sun_earth_observations as seo
+    from spintrack.filters.explorer import observations as seo
 
     config = load_config(data_dir() / "sensors" / "explorer11.toml")
     tape, ch = simulate_tape(TRUTH, config, 900.0, seed=5)
@@ -93,7 +93,7 @@ def test_direct_start_converges_and_axis_error_matches_sigma(case):
     rk = sol.rms_by_kind
     assert abs(rk["sun time"]["rms"] / config.sensor.sun_sigma_ms - 1) < 0.2, rk
     # amplitudes: relative error, so the cosine residuals over their per-row sigmas are unit normal
-    from filters import batch
+    from spintrack.filters.estimation import batch
 
     amp_rows = np.flatnonzero(sol.kind == batch.KIND_SUN_AMPLITUDE)
     z = sol.residual[amp_rows] / np.asarray(res.observations.sigma)[amp_rows]
@@ -105,7 +105,7 @@ def test_horizon_terminator_decision_matches_truth(case):
     limb and the terminator both channels predict the edge within the noise; such
     an edge (channel predictions at the truth closer than 3 sigma) cannot be
     decided by its residual, and either choice costs less than 3 sigma."""
-    from filters import sun_earth_observations as seo
+    from spintrack.filters.explorer import observations as seo
 
     config, tape, ch, data, init, res = case
     true = ch[np.asarray(tape.kind) != "sun"]
@@ -120,7 +120,7 @@ def test_horizon_terminator_decision_matches_truth(case):
 
 @pytest.mark.parametrize("offset_deg", [25.0])
 def test_converges_from_large_starting_error(case, offset_deg):
-    from filters import sun_earth_observations as seo
+    from spintrack.filters.explorer import observations as seo
 
     config, tape, ch, data, init, res = case
     axis = ExplorerSpin.spin_axis(TRUTH)
@@ -142,9 +142,9 @@ def test_lagrange_multiplier_form_matches_minimal(case):
     """Appendix IV as printed (9 direction cosines + omega, six orthonormality
     constraints) against the minimal (xi1, xi2, s0, sdot) solve, on the same rows
     (sun + horizon: smooth residuals)."""
-    from filters import batch
-    from filters import moore_lagrange as ml
-    from filters import sun_earth_observations as seo
+    from spintrack.filters.estimation import batch
+    from spintrack.filters.explorer import moore_lagrange as ml
+    from spintrack.filters.explorer import observations as seo
 
     config, tape, ch, data, init, res = case
     obs = res.observations.select(res.observations.kind != batch.KIND_EARTH_TERMINATOR)
@@ -162,8 +162,8 @@ def test_lagrange_multiplier_form_matches_minimal(case):
 
 
 def test_cli_solve_writes_solution(case, tmp_path):
-    from filters.cli import main
-    from filters.tape import write_tape
+    from spintrack.filters.cli.command import main
+    from spintrack.filters.io.tape import write_tape
 
     config, tape, ch, data, init, res = case
     tp = tmp_path / "x.csv"
@@ -173,7 +173,7 @@ def test_cli_solve_writes_solution(case, tmp_path):
                "--reject-k", "0", "--quiet"])
     assert rc == 0
     doc = json.loads(out.read_text())
-    from filters import batch
+    from spintrack.filters.estimation import batch
 
     assert doc["format"] == "spintrack-solution/1" and doc["model"] == "explorer-spin" and doc["method"] == "batch"
     assert set(batch.model_parameters(ExplorerSpin)) <= set(doc["parameters"]), sorted(doc["parameters"])

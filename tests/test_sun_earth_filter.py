@@ -21,13 +21,11 @@ from functools import lru_cache
 import numpy as np
 import pytest
 
-from filters.sun_earth_filter import (DEFAULT_FREE, KIND_AMPLITUDE, KIND_EARTH, KIND_SUN, SunEarthLayout,
-                                      SunEarthProcessNoise, SunEarthRows, SunEarthSettings, consistency,
-                                      state_errors, track_rows)
-from models.attitude_explorer import DAY_S
-from models.explorer_orbit import Orbit, earth_vector_er
-from models.frames import ra_dec_to_axis, xi_from_axis
-from models.sensors.earth_sensor import limb_contact_sunlit
+from spintrack.filters.explorer.sun_earth_filter import (DEFAULT_FREE, KIND_AMPLITUDE, KIND_EARTH, KIND_SUN, SunEarthLayout, SunEarthProcessNoise, SunEarthRows, SunEarthSettings, consistency, state_errors, track_rows)
+from spintrack.models.attitude_explorer import DAY_S
+from spintrack.models.explorer_orbit import Orbit, earth_vector_er
+from spintrack.models.frames import ra_dec_to_axis, xi_from_axis
+from spintrack.models.sensors.earth_sensor import limb_contact_sunlit
 
 ARCSEC = 1.0 / 3600.0
 FAN_HALF_LENGTH_DEG = 60.0
@@ -183,8 +181,8 @@ def run(seed, kind="ekf", smooth=False, precession_deg_day=1.0, duration_s=None,
 
 # ------------------------------------------------------------------ tests
 def test_generator_geometry_matches_explorer_spin():
-    from models.attitude_explorer import ExplorerSpin, explorer_params
-    from models.jaxconfig import jnp
+    from spintrack.models.attitude_explorer import ExplorerSpin, explorer_params
+    from spintrack.models.jaxconfig import jnp
 
     p = explorer_params(ra_deg=100.0, dec_deg=30.0, precession_deg_day=1.0, s0_deg=10.0)
     t = np.array([0.0, 123.4, 4000.0])
@@ -200,9 +198,9 @@ def test_measurement_residuals_against_numpy_geometry():
     (Appendix IV "Examination"): horizon ``(o . e - cos(rho + alpha)) / (d/dt)``, solar transit
     ``j4 . S / (d/dt)`` (central differences), amplitude ``k - i4 . S``; the flat-spin model equals
     ExplorerSpin; the Jacobian equals central differences of the residual."""
-    from filters.sun_earth_filter import ALL_PARAMS, FlatExplorerSpin, _kernels
-    from models.attitude_explorer import ExplorerSpin, explorer_params
-    from models.jaxconfig import jnp
+    from spintrack.filters.explorer.sun_earth_filter import ALL_PARAMS, FlatExplorerSpin, _kernels
+    from spintrack.models.attitude_explorer import ExplorerSpin, explorer_params
+    from spintrack.models.jaxconfig import jnp
 
     p = explorer_params(ra_deg=100.0, dec_deg=30.0, precession_deg_day=1.0, s0_deg=10.0)
     p.update(sun_gain=1.0, sun_gain_drift_per_day=0.0, sun_cal_exponent=1.0, earth_field_radius_deg=5.0)
@@ -273,7 +271,7 @@ def test_final_axis_within_three_sigma(ekf_runs):
 def test_nees_inside_chi_square_bounds(ekf_runs):
     """Final NEES over the seeds against the two-sided 95 % bounds of a mean of chi2(6) (independent
     runs), and the NIS mean over all used rows against its bounds (1 dof)."""
-    from filters.consistency import mean_bounds95
+    from spintrack.filters.estimation.consistency import mean_bounds95
 
     final = []
     for rows, truth, res in ekf_runs:
@@ -316,8 +314,8 @@ def test_ekf_and_ukf_agree(ekf_runs):
 def test_rts_matches_slit_smoother_where_transitions_coincide():
     """Without rate terms the layout's F is the slit filter's Taylor transition: the two RTS
     smoothers must give the same result on the same history (a random, consistent one)."""
-    from filters import sequential as sq
-    from filters.sun_earth_filter import rts_smooth
+    from spintrack.filters.scanner import sequential as sq
+    from spintrack.filters.explorer.sun_earth_filter import rts_smooth
 
     free = ("xi1_deg", "xi2_deg", "s0_deg", "sdot_deg_s")
     mine, slit = SunEarthLayout(free), sq.Layout(free)

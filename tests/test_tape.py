@@ -21,22 +21,8 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from filters.errors import InputError
-from filters.tape import (
-    KINDS,
-    TAPE_FORMAT,
-    Tape,
-    TapeRow,
-    TapeStream,
-    format_epoch,
-    format_tape,
-    iter_tape,
-    parse_epoch,
-    read_scat_tape,
-    read_tape,
-    write_scat_tape,
-    write_tape,
-)
+from spintrack.models.errors import InputError
+from spintrack.filters.io.tape import (KINDS, TAPE_FORMAT, Tape, TapeRow, TapeStream, format_epoch, format_tape, iter_tape, parse_epoch, read_scat_tape, read_tape, write_scat_tape, write_tape)
 
 BAD = Path(__file__).parent / "data" / "bad_tapes"
 EPOCH = "1968-09-25T02:55:26.000000Z"

@@ -24,7 +24,7 @@ NASA TN D-2103 (seed 001, Ch. 4, footnote 2).  We keep the same four terms:
    radius per day) and UT1 - TAI rate changes (length-of-day excess ~3 ms/day:
    2e-7 rad/day).  :func:`rotation_error_rad` measures it against skyfield.
 3. **Sun and Moon** as point masses (third-body acceleration, M&G eq. 3.37)
-   with geometric geocentric positions from DE421 (``models.ephemeris``),
+   with geometric geocentric positions from DE421 (``spintrack.models.ephemeris``),
    sampled once with skyfield and held as piecewise Chebyshev series
    (:class:`ChebyshevTable`, one-day segments, degree 12: interpolation
    error 1e-7 km for the Sun and 4e-8 km for the Moon against skyfield,
@@ -51,7 +51,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from models.jaxconfig import jax, jnp
+from spintrack.models.jaxconfig import jax, jnp
 
 __all__ = [
     "GM_EARTH_KM3_S2",
@@ -233,7 +233,7 @@ def rotation_error_rad(epoch, t_s):
     """Angle (rad) between :func:`gcrs_to_itrs` and skyfield's matrix at epoch + t_s."""
     from skyfield.framelib import itrs
 
-    from models.timescales import timescale
+    from spintrack.models.timescales import timescale
 
     later = timescale().tdb_jd(epoch.whole, epoch.tdb_fraction + t_s / 86400.0)
     d = np.asarray(gcrs_to_itrs(earth_rotation(epoch), t_s)) @ np.asarray(itrs.rotation_at(later)).T
@@ -258,8 +258,8 @@ def chebyshev_table(body, epoch, t_start_s, t_end_s, segment_s=86400.0, degree=1
     Each segment is sampled at its degree + 1 Chebyshev nodes (interpolation).
     Times: TDB seconds after the skyfield ``epoch``.
     """
-    from models.ephemeris import BODY_NAMES, ephemeris
-    from models.timescales import timescale
+    from spintrack.models.ephemeris import BODY_NAMES, ephemeris
+    from spintrack.models.timescales import timescale
 
     if t_end_s <= t_start_s:
         raise ValueError("chebyshev_table: t_end_s must exceed t_start_s")

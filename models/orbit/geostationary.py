@@ -1,7 +1,7 @@
 """Geostationary initial states: ATS-3 near 47 deg W (seed 001, Ch. 4).
 
 The idealized geostationary point is fixed in the ITRS on the equator and
-carried round by the Earth's rotation (``models.ephemeris.
+carried round by the Earth's rotation (``spintrack.models.ephemeris.
 spacecraft_geostationary``).  Its radius is the synchronous radius of the
 point-mass Earth (42164.17 km) unless ``radius_km`` is given;
 :func:`synchronous_radius_km` adds the equatorial J2 pull,
@@ -15,7 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from models.orbit.forces import EARTH_ROTATION_RATE_RAD_S, GM_EARTH_KM3_S2, R_EARTH_KM, unnormalized_coefficients
+from spintrack.models.orbit.forces import (EARTH_ROTATION_RATE_RAD_S, GM_EARTH_KM3_S2, R_EARTH_KM, unnormalized_coefficients)
 
 __all__ = ["ATS3_LONGITUDE_DEG", "synchronous_radius_km", "geostationary_state"]
 
@@ -40,7 +40,7 @@ def geostationary_state(epoch, longitude_deg=ATS3_LONGITUDE_DEG, radius_km=None)
 
     ``radius_km=None``: :func:`synchronous_radius_km` (with J2).
     """
-    from models.ephemeris import spacecraft_geostationary
+    from spintrack.models.ephemeris import spacecraft_geostationary
 
     r = synchronous_radius_km() if radius_km is None else float(radius_km)
     pos, vel = spacecraft_geostationary(epoch, longitude_deg, 0.0, r)

@@ -31,7 +31,7 @@ integrated together by one explicit Runge-Kutta scheme in jax:
 
 State vectors are ``x = (r_km, v_km_s)`` (6,) in the GCRS; ``accel`` is any
 ``accel(t_s, r_km, v_km_s) -> (3,)`` jax function, e.g. a
-:class:`models.orbit.forces.ForceModel`.
+:class:`spintrack.models.orbit.forces.ForceModel`.
 """
 from __future__ import annotations
 
@@ -40,7 +40,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from models.jaxconfig import jax, jnp
+from spintrack.models.jaxconfig import jax, jnp
 
 __all__ = [
     "GEO_STEP_S",

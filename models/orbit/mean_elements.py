@@ -46,8 +46,8 @@ from typing import NamedTuple
 
 import numpy as np
 
-from models.jaxconfig import jax, jnp
-from models.orbit.forces import GM_EARTH_KM3_S2, R_EARTH_KM, unnormalized_coefficients
+from spintrack.models.jaxconfig import jax, jnp
+from spintrack.models.orbit.forces import GM_EARTH_KM3_S2, R_EARTH_KM, unnormalized_coefficients
 
 __all__ = [
     "MOORE_K_MM3_REV2_DAY2",

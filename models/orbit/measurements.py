@@ -5,16 +5,16 @@ leaves the Moon's limb at the time t where
 
     h(t, x) = n_j(t) . m(t, x) + sin(phi + zeta) = 0,
 
-``n_j(t) = B2j R(s(t)) H`` the slit normal (``models.sensors.slit_scanner``),
+``n_j(t) = B2j R(s(t)) H`` the slit normal (``spintrack.models.sensors.slit_scanner``),
 ``m`` the apparent unit vector to the Moon's centre seen from the spacecraft
 at state ``x = (r, v)`` (GCRS km, km/s), ``phi = asin(R_moon / d)`` its
 apparent radius at distance ``d`` and ``zeta`` the slit half-width.  ``m``
 follows skyfield's ``observe().apparent()`` as used by
-``models.ephemeris.apparent_body``, but in jax so that it can be
+``spintrack.models.ephemeris.apparent_body``, but in jax so that it can be
 differentiated with respect to ``x``:
 
 - geometric geocentric Moon from DE421 as Chebyshev series
-  (:func:`models.orbit.forces.chebyshev_table`), and the Earth's
+  (:func:`spintrack.models.orbit.forces.chebyshev_table`), and the Earth's
   barycentric velocity ``v_E`` likewise;
 - light time: the Moon at ``t - lt`` seen from the observer at ``t``:
   ``p = M(t - lt) + E(t - lt) - E(t) - r = M(t - lt) - lt v_E - r`` (the
@@ -29,7 +29,7 @@ differentiated with respect to ``x``:
 
 The predicted transit nearest a measured time is found by Newton on
 ``h(t, x(t))`` along a trajectory (dense output of
-:mod:`models.orbit.integrate`); its sensitivity to the initial state is
+:mod:`spintrack.models.orbit.integrate`); its sensitivity to the initial state is
 
     d t_c / d x0 = -(dh/dx)(t_c) Phi(t_c, t0) / (dh/dt)(t_c)
 
@@ -62,12 +62,12 @@ from typing import NamedTuple
 
 import numpy as np
 
-from models.attitude import FixedAxis
-from models.jaxconfig import jax, jnp
-from models.orbit.forces import ChebyshevTable, chebyshev_position, chebyshev_table
-from models.orbit.integrate import interpolate_state, interpolate_stm
-from models.sensors.base import pad_rows
-from models.sensors.slit_scanner import slit_normals_s4
+from spintrack.models.attitude import FixedAxis
+from spintrack.models.jaxconfig import jax, jnp
+from spintrack.models.orbit.forces import ChebyshevTable, chebyshev_position, chebyshev_table
+from spintrack.models.orbit.integrate import interpolate_state, interpolate_stm
+from spintrack.models.sensors.base import pad_rows
+from spintrack.models.sensors.slit_scanner import slit_normals_s4
 
 __all__ = [
     "C_KM_S",
@@ -90,7 +90,7 @@ __all__ = [
 ]
 
 C_KM_S = 299792.458
-MOON_RADIUS_KM = 1737.4          # as models.ephemeris (IAU mean radius)
+MOON_RADIUS_KM = 1737.4          # as spintrack.models.ephemeris (IAU mean radius)
 ATTITUDE_KEYS = FixedAxis.parameters + ("gamma_deg", "sigma_deg", "epsilon_deg")
 CHUNK_ROWS = 128                 # rows per kernel call: one compile whatever the number of transits
 NEWTON_STEPS = 3                 # from the measured time: 1 step leaves ~1e-9 s at 100 us offsets
@@ -105,8 +105,8 @@ class MoonTables(NamedTuple):
 
 def earth_velocity_table(epoch, t_start_s, t_end_s, segment_s=86400.0, degree=12):
     """Barycentric velocity of the Earth (DE421, km/s) as piecewise Chebyshev series."""
-    from models.ephemeris import ephemeris
-    from models.timescales import timescale
+    from spintrack.models.ephemeris import ephemeris
+    from spintrack.models.timescales import timescale
 
     n_seg = max(1, int(np.ceil((t_end_s - t_start_s) / segment_s - 1e-9)))
     x = np.cos(np.pi * (np.arange(degree + 1) + 0.5) / (degree + 1))
@@ -203,7 +203,7 @@ _moon_rows = jax.jit(jax.vmap(_moon_row, in_axes=(None, None, 0, 0, 0, 0, 0)))
 def moon_transit_and_partials(traj, tables, att, t_obs, tau_obs, slit_index, zeta_rad):
     """Predicted egress times nearest ``t_obs`` and their partials, vectorised over rows.
 
-    ``traj``: a :class:`models.orbit.integrate.Trajectory` with the STM,
+    ``traj``: a :class:`spintrack.models.orbit.integrate.Trajectory` with the STM,
     ``att`` (N, 9) attitude rows (ATTITUDE_KEYS), ``t_obs`` (N,) tape
     seconds, ``tau_obs`` (N,) orbit TDB seconds of the same instants,
     ``slit_index`` (N,) 0..2, ``zeta_rad`` (N,).  Returns ``(t_c (N,),

@@ -42,7 +42,7 @@ rho ~ 30 km (a 3 ft/s probe after 6 h at GEO).
 """
 from __future__ import annotations
 
-from models.jaxconfig import jnp
+from spintrack.models.jaxconfig import jnp
 
 __all__ = [
     "FT_S_TO_M_S",

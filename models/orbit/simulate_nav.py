@@ -1,10 +1,10 @@
 """Simulated Moon-navigation sightings with the spacecraft on a propagated orbit (seed 001, Ch. 4 II.B).
 
-``models.simulator`` holds the spacecraft at a fixed geostationary point,
+``spintrack.models.simulator`` holds the spacecraft at a fixed geostationary point,
 which is right for attitude but not for navigation, where the parallax of
 the Moon against the orbit is the signal.  This module makes the report's
 Moon-egress data over the 25 Sept - 3 Oct 1968 arc on an orbit of the full
-force model (:mod:`models.orbit.forces`):
+force model (:mod:`spintrack.models.orbit.forces`):
 
 - sighting windows of Table 4-VIII (UTC hours on each day; the
   spacecraft in the Earth's shadow), data sets of ``scans_per_set`` spin
@@ -13,9 +13,9 @@ force model (:mod:`models.orbit.forces`):
   right ascension and declination, spin rate), used here as ICRF values,
   the azimuth origin drawn uniformly per data set; slit angles of Day 270
   (data/scenarios/ats3-day270.toml);
-- the trailing-edge egress times from :mod:`models.orbit.measurements`
+- the trailing-edge egress times from :mod:`spintrack.models.orbit.measurements`
   solved on the true trajectory (Newton to << 1 ns), kept with the
-  detection probabilities of ``models.simulator._moon_pulses`` (slit 1
+  detection probabilities of ``spintrack.models.simulator._moon_pulses`` (slit 1
   0.52, slits 2-3 0.85; Figure 4-5), Gaussian timing noise ``sigma_us``
   (5 us as the simulator; Ch. 2 E found 1-7 us set-to-set), and optional
   per-(day, slit) biases with the sign of Table 4-IX (``measured = true -
@@ -121,9 +121,9 @@ class NavSimulation:
     zeta_rad: np.ndarray        # (N,) slit half-width
     width_s: np.ndarray         # (N,) pulse width (2 sin(phi + zeta) / |dg/dt|)
     truth_state: np.ndarray     # (6,) at the orbit epoch
-    truth_trajectory: object    # models.orbit.integrate.Trajectory (with STM)
+    truth_trajectory: object    # spintrack.models.orbit.integrate.Trajectory (with STM)
     force_model: object
-    tables: object              # models.orbit.measurements.MoonTables
+    tables: object              # spintrack.models.orbit.measurements.MoonTables
     bias_s: np.ndarray          # (N,) correction c per row (t_true = t_measured + c, before noise)
 
     def __len__(self):
@@ -137,7 +137,7 @@ def tdb_seconds_after(epoch, times):
 
 def day_attitude(date, s0_deg, slit=None):
     """Fixed-axis parameters for a day from Table 4-III (first row), ICRF, with ``s0_deg``."""
-    from models.frames import ra_dec_to_axis, xi_from_axis
+    from spintrack.models.frames import ra_dec_to_axis, xi_from_axis
 
     ra, dec, rate = TABLE_4_III_FIRST[date]
     xi1, xi2 = xi_from_axis(ra_dec_to_axis(ra, dec))
@@ -158,13 +158,13 @@ def perturbed_attitude(params: dict, attitude_sigma, rng) -> dict:
 
 def simulate_moon_navigation(scenario: NavScenario, seed: int, step_s=None) -> NavSimulation:
     """Moon egress sightings on a propagated orbit over the scenario's windows."""
-    from models.jaxconfig import jnp
-    from models.orbit import measurements as M
-    from models.orbit.forces import build_force_model
-    from models.orbit.geostationary import geostationary_state
-    from models.orbit.integrate import GEO_STEP_S, interpolate_state, propagate_orbit
-    from models.sensors.slit_scanner import SlitScanner
-    from models.timescales import time_from_utc
+    from spintrack.models.jaxconfig import jnp
+    from spintrack.models.orbit import measurements as M
+    from spintrack.models.orbit.forces import build_force_model
+    from spintrack.models.orbit.geostationary import geostationary_state
+    from spintrack.models.orbit.integrate import GEO_STEP_S, interpolate_state, propagate_orbit
+    from spintrack.models.sensors.slit_scanner import SlitScanner
+    from spintrack.models.timescales import time_from_utc
 
     rng = np.random.default_rng(seed)
     step_s = GEO_STEP_S if step_s is None else float(step_s)
@@ -252,8 +252,8 @@ def moon_phase_angle_deg(epoch, tau_s, r_sc_km):
     spacecraft's parallax moves it by up to ~6 deg against the geocentric
     value; an orbit error of 1000 km by ~0.15 deg.
     """
-    from models.ephemeris import apparent_body
-    from models.timescales import timescale
+    from spintrack.models.ephemeris import apparent_body
+    from spintrack.models.timescales import timescale
 
     tau = np.atleast_1d(np.asarray(tau_s, dtype=np.float64))
     r = np.broadcast_to(np.asarray(r_sc_km, dtype=np.float64), (tau.size, 3))
@@ -305,9 +305,9 @@ def fit_phase_law_to_table_4_ix(dates=None, common_slope=False, longitude_deg=-4
     {slit: (a_us, b_us)}, rows)`` with rows a list of dicts (date, slit,
     phase_deg, table_us, law_us, residual_us).
     """
-    from models.orbit.geostationary import geostationary_state
-    from models.seed_tables import load_table
-    from models.timescales import time_from_utc
+    from spintrack.models.orbit.geostationary import geostationary_state
+    from spintrack.models.seed_tables import load_table
+    from spintrack.models.timescales import time_from_utc
 
     windows = {d: 0.5 * (h0 + h1) for d, h0, h1 in TABLE_4_VIII}
     table = load_table("4-IX")

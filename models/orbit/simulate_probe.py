@@ -5,7 +5,7 @@ The report's probe experiment: a 3-inch probe is pushed out of ATS-3 at
 does not fix well, and the star scanner times its transits across the three
 slits.  The navigator knows the speed and solves for the spacecraft state
 at ejection and the right ascension / declination of the ejection (the
-eight unknowns of eq. 16; :func:`filters.navigation.solve_orbit` with
+eight unknowns of eq. 16; :func:`spintrack.filters.navigation.differential_correction.solve_orbit` with
 ``probe=ProbeSetup(...)``).  Since neither real probe gave a solution, the
 report's results are simulations (Ch. 4 II.A.3, seed lines 2266-2293):
 "equatorial, 24 hour, circular spacecraft orbit (Kepler force field)",
@@ -22,11 +22,11 @@ This module makes the same data on propagated trajectories:
   (seed line 1822); t = 0 at ejection, the tape epoch = the orbit epoch;
 - **orbit**: ``force="kepler"`` (default, the report's assumption 1):
   point-mass Earth, circular orbit of one sidereal day at 47 deg W on the
-  equator of date; ``force="full"``: :func:`models.orbit.forces.
+  equator of date; ``force="full"``: :func:`spintrack.models.orbit.forces.
   build_force_model` (EGM96 4x4, Sun, Moon, SRP) from the geostationary
   point with J2;
 - **ejection**: azimuth ``A0`` and elevation ``E0`` in the moving system R
-  at t0 (seed Figures 4-7, 4-8; :func:`models.orbit.probe.ejection_velocity`),
+  at t0 (seed Figures 4-7, 4-8; :func:`spintrack.models.orbit.probe.ejection_velocity`),
   converted to the GCRS right ascension / declination that the estimator
   uses (:func:`ejection_ra_dec_deg`); the probe starts at ``X1(t0) + (0,
   dv u)`` (eq. 5) and is propagated in the same force field;
@@ -40,12 +40,12 @@ This module makes the same data on propagated trajectories:
   angles of Day 201 (Table 3-VII, data/scenarios/ats3-day201.toml: the
   report used "slit parameters determined ... from earlier experiments"),
   the azimuth origin drawn uniformly per data set as
-  :mod:`models.orbit.simulate_nav`; optional per-set attitude errors given
+  :mod:`spintrack.models.orbit.simulate_nav`; optional per-set attitude errors given
   to the navigator (``attitude_sigma``);
-- **transits**: first guesses from :meth:`models.sensors.slit_scanner.
+- **transits**: first guesses from :meth:`spintrack.models.sensors.slit_scanner.
   SlitScanner.predict_transits` with the probe direction at mid-set (inside
   the 15 deg field), then Newton on ``n_j(t) . (R2 - R1) = 0`` along both
-  trajectories (:func:`models.orbit.measurements.probe_transit_and_partials`,
+  trajectories (:func:`spintrack.models.orbit.measurements.probe_transit_and_partials`,
   converged << 1 ns); every transit is kept (detection probability 1 per
   slit, as the report's simulation) unless ``detect_probability`` says
   otherwise; Gaussian timing noise ``sigma_us`` (40 us), or uniform in
@@ -75,10 +75,6 @@ __all__ = [
     "circular_state",
     "ejection_ra_dec_deg",
     "simulate_probe_navigation",
-    "probe_observations",
-    "probe_setup",
-    "solve_probe",
-    "probe_errors",
 ]
 
 EJECTION_UTC_1968 = "1968-07-20T00:00:00Z"     # Day 202 0000 GMT (seed line 1822)
@@ -140,7 +136,7 @@ class ProbeSimulation:
     ejection_ra_deg: float           # GCRS direction of the ejection velocity
     ejection_dec_deg: float
     speed_km_s: float
-    truth_trajectory: object         # models.orbit.integrate.Trajectory (with STM)
+    truth_trajectory: object         # spintrack.models.orbit.integrate.Trajectory (with STM)
     probe_trajectory: object
     force_model: object
 
@@ -179,9 +175,9 @@ def circular_state(epoch, longitude_deg=-47.0, force="kepler"):
     ``kepler``: radius (GM / omega^2)^(1/3) = 42164.17 km, so that the
     point-mass orbit is circular with a period of one sidereal day (the
     report's "equatorial, 24 hour, circular"); ``full``: the J2 synchronous
-    radius (:func:`models.orbit.geostationary.synchronous_radius_km`).
+    radius (:func:`spintrack.models.orbit.geostationary.synchronous_radius_km`).
     """
-    from models.orbit.geostationary import geostationary_state, synchronous_radius_km
+    from spintrack.models.orbit.geostationary import geostationary_state, synchronous_radius_km
 
     return geostationary_state(epoch, longitude_deg, synchronous_radius_km(with_j2=(force != "kepler")))
 
@@ -194,8 +190,8 @@ def ejection_ra_dec_deg(state, azimuth_deg, elevation_deg):
     >>> [round(v, 6) for v in ejection_ra_dec_deg(x, 90.0, 0.0)]     # along-track = +y
     [90.0, 0.0]
     """
-    from models.jaxconfig import jnp
-    from models.orbit.probe import ejection_velocity
+    from spintrack.models.jaxconfig import jnp
+    from spintrack.models.orbit.probe import ejection_velocity
 
     x = np.asarray(state, dtype=float)
     u = np.asarray(ejection_velocity(1.0, np.radians(azimuth_deg), np.radians(elevation_deg),
@@ -207,7 +203,7 @@ _KEPLER = None
 
 
 def _force_model(scenario, epoch, end_s):
-    from models.orbit.forces import ForceModel, build_force_model
+    from spintrack.models.orbit.forces import ForceModel, build_force_model
 
     global _KEPLER
     if scenario.force == "kepler":       # one instance: the compiled propagation is keyed on the model's identity
@@ -228,20 +224,20 @@ def _noise(rng, scenario, n):
 
 
 def _positions(traj, tau_s):
-    from models.jaxconfig import jax, jnp
-    from models.orbit.integrate import interpolate_state
+    from spintrack.models.jaxconfig import jax, jnp
+    from spintrack.models.orbit.integrate import interpolate_state
 
     return jax.vmap(interpolate_state, in_axes=(None, 0))(traj, jnp.asarray(tau_s, dtype=jnp.float64))[:, :3]
 
 
 def simulate_probe_navigation(scenario: ProbeScenario, seed: int) -> ProbeSimulation:
     """Probe transits on propagated spacecraft and probe trajectories over the scenario's windows."""
-    from models.jaxconfig import jnp
-    from models.orbit import measurements as M
-    from models.orbit.integrate import interpolate_state, propagate_orbit
-    from models.orbit.simulate_nav import perturbed_attitude, tdb_seconds_after
-    from models.sensors.slit_scanner import SlitScanner
-    from models.timescales import time_from_utc
+    from spintrack.models.jaxconfig import jnp
+    from spintrack.models.orbit import measurements as M
+    from spintrack.models.orbit.integrate import interpolate_state, propagate_orbit
+    from spintrack.models.orbit.simulate_nav import perturbed_attitude, tdb_seconds_after
+    from spintrack.models.sensors.slit_scanner import SlitScanner
+    from spintrack.models.timescales import time_from_utc
 
     rng = np.random.default_rng(seed)
     epoch_iso = scenario.ejection_utc
@@ -312,80 +308,3 @@ def simulate_probe_navigation(scenario: ProbeScenario, seed: int) -> ProbeSimula
         ejection_dec_deg=dec, speed_km_s=speed_km_s, truth_trajectory=traj, probe_trajectory=traj_p, force_model=fm)
 
 
-def probe_observations(sim: ProbeSimulation, attitude="given", sigma_us=None, mask=None, noise_s=None):
-    """:class:`filters.navigation.NavObservations` of the probe rows (as ``observations_from_simulation``).
-
-    ``attitude``: "given" (the navigator's, perturbed by ``attitude_sigma``)
-    or "true"; ``sigma_us``: the weight (default the scenario's); ``mask``:
-    rows to keep (e.g. ``sim.hours <= 4``); ``noise_s``: if given, (N,)
-    timing errors replacing the simulated ones (``t = t_true + noise_s``;
-    tau shifted with t), to reuse one noise-free simulation.  The ``day``
-    label is the sighting window (``"1968-07-20+0.5h"``, ``"...+24.4h"``),
-    so that ``solve_orbit(..., arc_extension=True)`` solves the first
-    orbit's sightings before adding the second's.
-    """
-    from filters.navigation import NavObservations
-    from models.orbit.measurements import ATTITUDE_KEYS
-
-    source = sim.attitude_given if attitude == "given" else sim.attitude_true
-    att = np.array([[source[int(k)][name] for name in ATTITUDE_KEYS] for k in sim.set_key]).reshape(-1, 9)
-    t, tau = sim.t, sim.tau_s
-    if noise_s is not None:
-        t = sim.t_true + np.asarray(noise_s, dtype=float)
-        tau = sim.tau_s + (t - sim.t)
-    # one label per sighting window: solve_orbit(arc_extension=True) adds the windows one at a time
-    hours = [h0 for h0, _ in sim.scenario.windows_h]
-    day = np.array([f"{sim.ejection_utc[:10]}+{hours[k]:g}h" for k in sim.window])
-    obs = NavObservations(t, tau, sim.slit, att, sim.zeta_rad, day, sim.set_key,
-                          sim.scenario.sigma_us if sigma_us is None else float(sigma_us))
-    return obs if mask is None else obs.select(mask)
-
-
-def probe_setup(sim: ProbeSimulation, start_deg=None):
-    """:class:`filters.navigation.ProbeSetup`: known speed, starting (RA, Dec) ``start_deg`` (default truth)."""
-    from filters.navigation import ProbeSetup
-
-    ra, dec = (sim.ejection_ra_deg, sim.ejection_dec_deg) if start_deg is None else start_deg
-    return ProbeSetup(dv_km_s=sim.speed_km_s, ra_deg=float(ra), dec_deg=float(dec))
-
-
-def solve_probe(sim: ProbeSimulation, obs, start_state, start_deg, **kw):
-    """:func:`filters.navigation.solve_orbit` in the 8-unknown probe form, in the simulation's force field.
-
-    ``start_state`` (6,) a-priori spacecraft state at ejection; ``start_deg``
-    the a-priori ejection (RA, Dec).  The propagated arc covers the whole
-    simulation (one compiled propagation for any subset of the rows).
-    """
-    from filters.navigation import solve_orbit
-    from models.timescales import time_from_utc
-
-    kw.setdefault("tau_end_s", float(sim.truth_trajectory.t_s[-1]) - 700.0)
-    return solve_orbit(obs, np.asarray(start_state, dtype=float), time_from_utc(sim.ejection_utc),
-                       force_model=sim.force_model, step_s=sim.scenario.step_s, probe=probe_setup(sim, start_deg),
-                       **kw)
-
-
-def probe_errors(sol, sim: ProbeSimulation) -> dict:
-    """Errors true - estimated (the report's sign, Table 4-IV notes) at ejection.
-
-    Keys: ``dr_km`` (3,) GCRS, ``dv_m_s`` (3,), ``rsw_km`` (3,) radial /
-    along / cross-track, ``dra_deg``, ``ddec_deg``, ``rss_km``, ``sigma_r_km``
-    (3,) reported 1-sigma of x, y, z, ``q_pos`` the position error
-    normalised by the reported covariance (chi-square, 3 dof, if consistent;
-    NaN where the covariance is singular).
-    """
-    from filters.navigation import rsw_basis
-
-    d = sim.truth_state - sol.state
-    ra, dec = sol.probe_direction_deg
-    dra = (sim.ejection_ra_deg - ra + 180.0) % 360.0 - 180.0
-    cov = np.asarray(sol.covariance)[:3, :3]
-    try:
-        q = float(d[:3] @ np.linalg.solve(cov, d[:3]))
-    except np.linalg.LinAlgError:          # rank-deficient normal matrix (sightings too short)
-        q = float("nan")
-    return {
-        "dr_km": d[:3], "dv_m_s": d[3:] * 1e3, "rsw_km": rsw_basis(sim.truth_state) @ d[:3],
-        "dra_deg": float(dra), "ddec_deg": float(sim.ejection_dec_deg - dec), "rss_km": float(np.linalg.norm(d[:3])),
-        "sigma_r_km": np.sqrt(np.diag(cov)), "q_pos": q,
-    }

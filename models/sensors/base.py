@@ -14,7 +14,7 @@ from typing import Protocol
 
 import numpy as np
 
-from models.jaxconfig import jax, jnp
+from spintrack.models.jaxconfig import jax, jnp
 
 NEWTON_ITERATIONS = 6
 
@@ -25,7 +25,7 @@ class TransitSensor(Protocol):
 
     * ``kind``: the tape's sensor name;
     * a jax constraint ``g(params, t, direction, channel)`` that is zero at
-      the event (e.g. :func:`models.sensors.slit_scanner.slit_constraint`);
+      the event (e.g. :func:`spintrack.models.sensors.slit_scanner.slit_constraint`);
     * ``predict_transits(params, directions, t_start, t_end, model)``: every
       event in a window, as a dict of arrays with ``t`` and ``source``;
     * ``transit_times_near(params, directions, channels, t_guess, model)``:

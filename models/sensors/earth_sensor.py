@@ -45,10 +45,10 @@ from functools import lru_cache
 
 import numpy as np
 
-from models.attitude_explorer import ExplorerSpin
-from models.explorer_orbit import EARTH_RADIUS_KM
-from models.jaxconfig import jax, jnp
-from models.sensors.base import bucket_size, pad_rows, solve_events
+from spintrack.models.attitude_explorer import ExplorerSpin
+from spintrack.models.explorer_orbit import EARTH_RADIUS_KM
+from spintrack.models.jaxconfig import jax, jnp
+from spintrack.models.sensors.base import bucket_size, pad_rows, solve_events
 
 HORIZON, TERMINATOR = 0, 1
 N_CIRCLE = 64
@@ -161,7 +161,7 @@ class EarthSensor:
 
     ``earth_vectors`` arguments are callables ``t (N,) -> (N, 3)`` giving the
     spacecraft -> Earth-centre vector in Earth radii (e.g.
-    ``lambda t: models.explorer_orbit.earth_vector_er(orbit, t)``), because
+    ``lambda t: spintrack.models.explorer_orbit.earth_vector_er(orbit, t)``), because
     the Earth moves during the window; ``sun_unit`` (3,) is the Sun in S1.
     """
 

@@ -34,10 +34,10 @@ from functools import lru_cache
 
 import numpy as np
 
-from models.attitude import FixedAxis
-from models.frames import B_matrix, R_matrix, slit_rho_deg
-from models.jaxconfig import jax, jnp
-from models.sensors.base import solve_events
+from spintrack.models.attitude import FixedAxis
+from spintrack.models.frames import B_matrix, R_matrix, slit_rho_deg
+from spintrack.models.jaxconfig import jax, jnp
+from spintrack.models.sensors.base import solve_events
 
 ARCMIN = np.pi / (180.0 * 60.0)
 SLITS = (1, 2, 3)
@@ -246,7 +246,7 @@ class SlitScanner:
     @staticmethod
     def constraint_and_rate(params, t, directions, slits, model=FixedAxis):
         """``(n_j(t) . S, d(n_j . S)/dt)`` for each row (slits numbered 1..3)."""
-        from models.sensors.base import bucket_size, pad_rows
+        from spintrack.models.sensors.base import bucket_size, pad_rows
 
         t = np.asarray(t, dtype=float)
         n = t.shape[0]

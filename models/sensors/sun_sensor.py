@@ -3,7 +3,7 @@
 The sensor is collimated to a fan 120 deg long parallel to the angular
 momentum and 10 deg wide across it (the text; Fig. 2's caption says 20 deg
 wide), looking along the telescope axis i4. The fan is the (i4, k4) plane of
-the body frame (:mod:`models.attitude_explorer`), so the Sun S crosses it
+the body frame (:mod:`spintrack.models.attitude_explorer`), so the Sun S crosses it
 when::
 
     g(t) = j4(t) . S = 0,     with i4 . S > 0 and |k4 . S| <= sin 60 deg
@@ -23,7 +23,7 @@ the calibration is known before launch but drifts. At the spike
 
 All three calibration terms are parameters (in the params dict) so an
 estimator can fit them. Everything is jax-traceable; times come from
-:func:`models.sensors.base.solve_events`.
+:func:`spintrack.models.sensors.base.solve_events`.
 """
 from __future__ import annotations
 
@@ -32,10 +32,10 @@ from functools import lru_cache
 
 import numpy as np
 
-from models.attitude_explorer import DAY_S, ExplorerSpin
-from models.frames import H_matrix
-from models.jaxconfig import jax, jnp
-from models.sensors.base import solve_events
+from spintrack.models.attitude_explorer import DAY_S, ExplorerSpin
+from spintrack.models.frames import H_matrix
+from spintrack.models.jaxconfig import jax, jnp
+from spintrack.models.sensors.base import solve_events
 
 CALIBRATION_DEFAULTS = {"sun_gain": 1.0, "sun_gain_drift_per_day": 0.0, "sun_cal_exponent": 1.0}
 
@@ -89,7 +89,7 @@ def body_components(params, t, directions, model=ExplorerSpin):
 class SunSensor:
     """The fan sensor's fixed geometry; calibration terms live in the params.
 
-    >>> from models.attitude_explorer import explorer_params
+    >>> from spintrack.models.attitude_explorer import explorer_params
     >>> p = explorer_params(ra_deg=0.0, dec_deg=90.0, s0_deg=0.0)   # p = k1: spin plane = equator
     >>> sun = [np.cos(np.radians(45.0)), np.sin(np.radians(45.0)), 0.0]
     >>> ev = SunSensor().predict_transits(p, [sun], 0.0, 6.0)

@@ -34,12 +34,12 @@ TABLE_3_VIII = ["xi1_deg", "xi2_deg", "s0_deg", "sdot_deg_s", "sddot_deg_s2", "s
 
 
 def _setup(n_sets, seed, **changes):
-    from filters import batch
-    from filters.cli import simulation_to_tape
-    from filters.config import load_config
-    from filters.scenarios import load_scenario
-    from models.paths import data_dir
-    from models.simulator import simulate
+    from spintrack.filters.estimation import batch
+    from spintrack.filters.io.simulation import simulation_to_tape
+    from spintrack.filters.io.config import load_config
+    from spintrack.filters.io.scenarios import load_scenario
+    from spintrack.models.paths import data_dir
+    from spintrack.models.simulator import simulate
 
     scenario = dataclasses.replace(load_scenario("ats3-day269"), n_sets=n_sets, **changes)
     sim = simulate(scenario, seed)
@@ -55,7 +55,7 @@ def _diff(k, a, b):
 
 
 def efficiency(free, n_sets, seeds, reject_k=2.0):
-    from filters import batch
+    from spintrack.filters.estimation import batch
 
     z_crb = {k: [] for k in free}
     z_rep = {k: [] for k in free}
@@ -78,7 +78,7 @@ def efficiency(free, n_sets, seeds, reject_k=2.0):
 def bench_batch():
     from scipy.optimize import least_squares
 
-    from filters import batch
+    from spintrack.filters.estimation import batch
 
     n_seeds = int(os.environ.get("SPINTRACK_BENCH_SETS", "100"))
     rows = []

@@ -12,7 +12,7 @@ benchmark draws the prior.
 
 * NIS: pooled over every update of every pass. Each update was accepted inside its acceptance
   region ``NIS <= nis_limit`` (the 0.999 chi-square gate, narrowed by the clutter test), so the
-  reference is the truncated chi-square: :func:`filters.consistency.gated_mean_bounds95`. The
+  reference is the truncated chi-square: :func:`spintrack.filters.estimation.consistency.gated_mean_bounds95`. The
   plain chi-square(n) bounds are printed beside it.
 * NEES: final state error against the truth over passes, bounds ``chi2.ppf([0.025, 0.975], m n)/m``.
 * ``SPINTRACK_BENCH_PASSES`` passes (default 100, as the issue asks).
@@ -30,8 +30,8 @@ from tests.benchmarks.bench_sequential import FREE, _d, _labels_init, _sim
 def consistency_mc(n_passes=100, noise_rate=50.0, inflate=100.0, seed0=1000, kinds=("ekf", "ukf")):
     from scipy.stats import chi2
 
-    from filters import sequential as sq
-    from filters.consistency import gated_mean_bounds95, mean_bounds95
+    from spintrack.filters.scanner import sequential as sq
+    from spintrack.filters.estimation.consistency import gated_mean_bounds95, mean_bounds95
 
     rng = np.random.default_rng(5)
     runs = {k: {"nis": [], "lim": [], "nees": [], "noise": 0, "div": 0} for k in kinds}

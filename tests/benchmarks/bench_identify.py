@@ -78,12 +78,12 @@ def score_set(ident, sim, rows, n_scans):
 
 
 def run_case(name, n_sets_total, apriori=True, noise_rate=None, seed0=1000):
-    from filters.cli import simulation_to_tape
-    from filters.config import load_config
-    from filters.identify import identify_tape
-    from filters.scenarios import load_scenario
-    from models.paths import data_dir
-    from models.simulator import simulate
+    from spintrack.filters.io.simulation import simulation_to_tape
+    from spintrack.filters.io.config import load_config
+    from spintrack.filters.identify.scat import identify_tape
+    from spintrack.filters.io.scenarios import load_scenario
+    from spintrack.models.paths import data_dir
+    from spintrack.models.simulator import simulate
 
     base = load_scenario(name)
     changes = {"n_sets": min(8, n_sets_total)}
@@ -120,12 +120,12 @@ def run_case(name, n_sets_total, apriori=True, noise_rate=None, seed0=1000):
 
 def time_one_set(noise_rate=280.0, seed=4242):
     """Seconds to identify one 25-scan set of ~4,000 pulses, whole sky, after warm-up."""
-    from filters.cli import simulation_to_tape
-    from filters.config import load_config
-    from filters.identify import identify_tape
-    from filters.scenarios import load_scenario
-    from models.paths import data_dir
-    from models.simulator import simulate
+    from spintrack.filters.io.simulation import simulation_to_tape
+    from spintrack.filters.io.config import load_config
+    from spintrack.filters.identify.scat import identify_tape
+    from spintrack.filters.io.scenarios import load_scenario
+    from spintrack.models.paths import data_dir
+    from spintrack.models.simulator import simulate
 
     sc = dataclasses.replace(load_scenario("ats3-day269"), n_sets=1, noise_rate_hz=noise_rate)
     cfg = dataclasses.replace(load_config(data_dir() / sc.config), apriori=None)

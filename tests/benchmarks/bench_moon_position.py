@@ -1,6 +1,6 @@
 """Benchmark: the Moon's position from egress transits, spacecraft known (issue 6; seed 001 Ch. 4 II.B.4).
 
-Simulated Table 4-VIII sightings (:mod:`models.orbit.simulate_nav`, data
+Simulated Table 4-VIII sightings (:mod:`spintrack.models.orbit.simulate_nav`, data
 sets of 25 scans every 120 s) on the propagated orbit; the Moon of the
 simulation is DE421, so the error of a solution is its estimated
 correction to DE421.  Every solve starts 3000 km off (the report: "initial
@@ -11,7 +11,7 @@ guesses, several 1000 km from the solution led to the right solution").
 * B: A with the "per-day" model (an offset per night);
 * C: A with Table 4-IX's corrections as uncorrected biases (Figure 4-24);
 * D: A with the spacecraft's trajectory from an orbit solution
-  (:func:`filters.navigation.solve_orbit`) of an *independent* set of the
+  (:func:`spintrack.filters.navigation.differential_correction.solve_orbit`) of an *independent* set of the
   same transits (another 5 us noise draw, per-set attitude errors of a
   star solution), as the report's three independent transit sets;
 * E: all ten days of Table 4-VIII (5 Sept - 3 Oct, the report's single
@@ -42,7 +42,7 @@ def _start(model, n_days=None):
 
 
 def _case(label, obs, traj, sim, model, epoch, target="-50..+40 km (Fig. 4-23); < 60 s"):
-    from filters import moon_position as MP
+    from spintrack.filters.navigation import moon_position as MP
 
     t0 = time.perf_counter()
     corr = MP.make_correction(model, obs, epoch)
@@ -68,9 +68,9 @@ def _case(label, obs, traj, sim, model, epoch, target="-50..+40 km (Fig. 4-23); 
 
 
 def bench_moon_position():
-    from filters import navigation as N
-    from models.orbit import simulate_nav as S
-    from models.timescales import time_from_utc
+    from spintrack.filters.navigation import differential_correction as N
+    from spintrack.models.orbit import simulate_nav as S
+    from spintrack.models.timescales import time_from_utc
 
     rows = []
     t0 = time.perf_counter()
@@ -91,7 +91,7 @@ def bench_moon_position():
     c.t = a.t - bias
     rows.append(_case("C: A + Table 4-IX biases uncorrected", c, sim.truth_trajectory, sim, "orbit", epoch,
                       "-50..+480 km (Fig. 4-24)"))
-    from models.orbit.measurements import ATTITUDE_KEYS
+    from spintrack.models.orbit.measurements import ATTITUDE_KEYS
 
     other = N.observations_from_simulation(sim, attitude="true", sigma_us=5.0)
     noise2 = np.random.default_rng(9).normal(0.0, 5e-6, len(other))
@@ -101,7 +101,7 @@ def bench_moon_position():
         other.attitude[:, ATTITUDE_KEYS.index(name)] += np.array([off[int(k)] for k in other.set_key])
     t0 = time.perf_counter()
     orbit = N.solve_orbit(other, sim.truth_state + PERTURB, epoch, force_model=sim.force_model, tables=sim.tables)
-    from filters.navigation import position_errors
+    from spintrack.filters.navigation.differential_correction import position_errors
 
     d_sc, _ = position_errors(orbit.trajectory, sim.truth_trajectory, a.tau_s[::50])
     rows.append(_case(f"D: A, spacecraft from an orbit solution of independent transits (its error up to "

@@ -30,7 +30,7 @@ ATT_SIGMA = {"xi1_deg": 1.5e-3, "xi2_deg": 1.3e-3, "s0_deg": 1e-3}
 
 
 def _errors(sol, sim):
-    from filters.navigation import position_errors
+    from spintrack.filters.navigation.differential_correction import position_errors
 
     tau_all = np.arange(0.0, float(sim.truth_trajectory.t_s[-1]) - 600.0, 1800.0)
     d_all, rsw_all = position_errors(sol.trajectory, sim.truth_trajectory, tau_all)
@@ -39,8 +39,8 @@ def _errors(sol, sim):
 
 
 def _case(label, sim, obs, truth_coef=None, **kw):
-    from filters import navigation as N
-    from models.timescales import time_from_utc
+    from spintrack.filters.navigation import differential_correction as N
+    from spintrack.models.timescales import time_from_utc
 
     t0 = time.perf_counter()
     sol = N.solve_orbit(obs, sim.truth_state + PERTURB, time_from_utc(sim.orbit_epoch_utc),
@@ -66,14 +66,14 @@ def _case(label, sim, obs, truth_coef=None, **kw):
 
 
 def bench_navigation():
-    from filters import navigation as N
-    from models.orbit import simulate_nav as S
+    from spintrack.filters.navigation import differential_correction as N
+    from spintrack.models.orbit import simulate_nav as S
 
     t0 = time.perf_counter()
     sim = S.simulate_moon_navigation(S.NavScenario(sigma_us=0.0), 2024)
     t_sim = time.perf_counter() - t0
     rng = np.random.default_rng(7)
-    from models.orbit.measurements import ATTITUDE_KEYS
+    from spintrack.models.orbit.measurements import ATTITUDE_KEYS
 
     base = N.observations_from_simulation(sim, attitude="true", sigma_us=5.0)
     noise = rng.normal(0.0, 5e-6, len(base))
@@ -101,8 +101,8 @@ def bench_navigation():
     coef, fit_rows = S.fit_phase_law_to_table_4_ix([d for d, _, _ in S.ARC_1968])
     e = N.observations_from_simulation(sim, attitude="true", sigma_us=5.0)
     e.attitude = b.attitude.copy()
-    from models.orbit.integrate import interpolate_state
-    from models.timescales import time_from_utc
+    from spintrack.models.orbit.integrate import interpolate_state
+    from spintrack.models.timescales import time_from_utc
 
     r_sc = np.array([np.asarray(interpolate_state(sim.truth_trajectory, float(t)))[:3] for t in e.tau_s])
     phase = S.moon_phase_angle_deg(time_from_utc(sim.orbit_epoch_utc), e.tau_s, r_sc)

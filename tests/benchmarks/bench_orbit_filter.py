@@ -9,7 +9,7 @@ axis 0.02 deg) and the orbit 30 km / 2 m/s off (bench_navigation's PERTURB) with
 Rows: the filter with stars (attitude estimated), filtered and RTS-smoothed, one pass and two
 (the second linearised about the first's smoothed estimate); the filter on the Moon transits alone
 with the true attitude (as the batch takes it), no process noise, one and two passes; the batch
-(filters.navigation.solve_orbit, true attitude) on the same Moon transits.  Position errors true -
+(spintrack.filters.navigation.differential_correction.solve_orbit, true attitude) on the same Moon transits.  Position errors true -
 estimated at the transit times (inside the windows: radial/along/cross worst), at the final transit,
 the final reported sigma, the NIS mean against its 95 % bounds, run time.
 """
@@ -29,7 +29,7 @@ def _rsw_worst(rsw):
 
 
 def _row(label, res, elapsed, sigma_note=True):
-    from filters.consistency import mean_bounds95
+    from spintrack.filters.estimation.consistency import mean_bounds95
 
     fin = res.position_error_rsw_km[-1]
     sig = np.sqrt(np.diag(res.final_covariance))[:3]
@@ -46,10 +46,10 @@ def _row(label, res, elapsed, sigma_note=True):
 
 
 def bench_orbit_filter():
-    from filters import navigation as N
-    from filters import orbit_filter as OF
-    from models.orbit import simulate_nav as S
-    from models.timescales import time_from_utc
+    from spintrack.filters.navigation import differential_correction as N
+    from spintrack.filters.navigation import orbit_filter as OF
+    from spintrack.models.orbit import simulate_nav as S
+    from spintrack.models.timescales import time_from_utc
 
     rows = []
     t0 = time.perf_counter()
@@ -97,7 +97,7 @@ def bench_orbit_filter():
     _, rsw_b = N.position_errors(sol.trajectory, sim.truth_trajectory, obs_m.tau_s)
     xb = OF._interp_rows(sol.trajectory, obs_m.tau_s[-1:])[0][0]
     # batch combined with the filter's prior (information form), compared with the Moon-only EKF
-    from models.orbit.integrate import interpolate_stm
+    from spintrack.models.orbit.integrate import interpolate_stm
 
     Ib, Ip = np.linalg.inv(sol.covariance[:6, :6]), np.linalg.inv(P0)
     Pe = np.linalg.inv(Ib + Ip)

@@ -1,6 +1,6 @@
 """Benchmark: ejected-probe navigation, our Tables 4-IV and 4-V (issue 6; seed 001 Ch. 4 II.A.3).
 
-Two noise-free simulations (:mod:`models.orbit.simulate_probe`, Kepler
+Two noise-free simulations (:mod:`spintrack.models.orbit.simulate_probe`, Kepler
 field, circular 24 h orbit, 3 ft/s): Table 4-IV's ejection (A0 = 9 deg,
 E0 = -40 deg, sightings 5 min - 6 h) and Table 4-V's (A0 = -2 deg 19',
 sightings 0.5-6 h and 24.4-26 h).  For each of ``SEEDS`` one list of
@@ -29,7 +29,7 @@ LENGTHS_V = (3.0, 4.0, 5.0, 6.0, 24.5, 25.0, 26.0)
 
 
 def _report_row(table, T):
-    from models.seed_tables import load_table
+    from spintrack.models.seed_tables import load_table
 
     t = load_table(table)
     rows = t[np.isclose(t["T_h"], T)]
@@ -44,7 +44,7 @@ def _report_row(table, T):
 
 
 def _solve_lengths(sim, table, lengths, noise_lists, start_deg):
-    from models.orbit import simulate_probe as SP
+    from spintrack.models.orbit import simulate_probe as SP
 
     out = []
     for T in lengths:
@@ -88,7 +88,7 @@ def _solve_lengths(sim, table, lengths, noise_lists, start_deg):
 
 
 def bench_probe():
-    from models.orbit import simulate_probe as SP
+    from spintrack.models.orbit import simulate_probe as SP
 
     rows = []
     sims = {}

@@ -11,7 +11,7 @@
 * Speed: pulses per second through the EKF whole tape and one pulse at a time (``Tracker.push``), UKF,
   association included, initialisation excluded (``initial=``); the peer: filterpy's
   UnscentedKalmanFilter with plain numpy fx/hx of the same model on the same associated pulses.
-* Scan engine (:mod:`filters.scan_filter`, the whole-tape path): pulses per second for EKF and UKF on
+* Scan engine (:mod:`spintrack.filters.scanner.scan_engine`, the whole-tape path): pulses per second for EKF and UKF on
   the same 4-set tape and on the scenario's 8 sets, association and sky included, initialisation
   excluded, against the per-pulse engine's estimates in the same run (max |difference| in sigma, rows
   associated differently) and the filterpy peer's updates per second.
@@ -28,11 +28,11 @@ FREE = ["xi1_deg", "xi2_deg", "s0_deg", "sdot_deg_s", "sddot_deg_s2", "sigma_deg
 
 
 def _sim(n_sets, seed, **changes):
-    from filters.cli import simulation_to_tape
-    from filters.config import load_config
-    from filters.scenarios import load_scenario
-    from models.paths import data_dir
-    from models.simulator import simulate
+    from spintrack.filters.io.simulation import simulation_to_tape
+    from spintrack.filters.io.config import load_config
+    from spintrack.filters.io.scenarios import load_scenario
+    from spintrack.models.paths import data_dir
+    from spintrack.models.simulator import simulate
 
     scenario = dataclasses.replace(load_scenario("ats3-day269"), n_sets=n_sets, **changes)
     sim = simulate(scenario, seed)
@@ -40,21 +40,21 @@ def _sim(n_sets, seed, **changes):
 
 
 def _labels_init(cfg, sim):
-    from filters import sequential as sq
+    from spintrack.filters.scanner import sequential as sq
 
     src, sl = list(sim.source), np.asarray(sim.slit)
     return sq.batch_initializer(cfg, FREE, labels=lambda rows: ([src[i] for i in rows], sl[rows]))
 
 
 def _d(k, a, b):
-    from filters.sequential import wrap180
+    from spintrack.filters.estimation.kalman import wrap180
 
     return float(wrap180(a - b)) if k == "s0_deg" else a - b
 
 
 def agreement(n_sets=8, seed=269):
-    from filters import batch
-    from filters import sequential as sq
+    from spintrack.filters.estimation import batch
+    from spintrack.filters.scanner import sequential as sq
 
     sim, tape, cfg = _sim(n_sets, seed)
     truth = {k: v for k, v in sim.truth["parameters"].items() if k not in ("ra_deg", "dec_deg")}
@@ -88,8 +88,8 @@ def consistency(n_passes=20, noise_rate=50.0, kinds=("ekf", "ukf"), seed0=1000, 
     The gate (0.999) truncates the NIS: its expected mean is then 0.988, not 1."""
     from scipy.stats import chi2
 
-    from filters import sequential as sq
-    from filters.consistency import mean_bounds95
+    from spintrack.filters.scanner import sequential as sq
+    from spintrack.filters.estimation.consistency import mean_bounds95
 
     out = {}
     runs = {k: {"nis": [], "nis_inside": 0, "nees": [], "noise_updates": 0, "updates": 0} for k in kinds}
@@ -137,8 +137,8 @@ def robustness(seed=31, gap_s=30.0, spin_error=0.005, noise_rate=300.0, n_sets=6
     pulses/s without it 15 % of the updates are wrong pulses and the clean start diverges after
     the gap). Both engines: the per-pulse tracker (keys ``clean``, ``wrong spin``) and the scan engine, the
     default of ``track`` for a tape file (``scan clean``, ``scan wrong spin``)."""
-    from filters import scan_filter as sf
-    from filters import sequential as sq
+    from spintrack.filters.scanner import scan_engine as sf
+    from spintrack.filters.scanner import sequential as sq
 
     sim, tape, cfg = _sim(n_sets, seed, noise_rate_hz=noise_rate)
     truth = {k: v for k, v in sim.truth["parameters"].items()}
@@ -182,7 +182,7 @@ def speed(seed=7, repeats=3):
     batch solution and its identified sources), after one warm-up pass (jit compilation).
     ``stream``: rows pushed one at a time through :meth:`Tracker.push` as they would arrive;
     ``file``: :func:`track_tape` on the whole tape (the same per-pulse path). Best of ``repeats``."""
-    from filters import sequential as sq
+    from spintrack.filters.scanner import sequential as sq
 
     sim, tape, cfg, initial = _speed_setup(seed)
     rows = list(zip(tape.set_id.tolist(), tape.t.tolist(), tape.kind.tolist(), tape.width.tolist()))
@@ -211,7 +211,7 @@ def speed(seed=7, repeats=3):
 def filterpy_peer(sp, tape, cfg, initial, alpha=None):
     """filterpy's own UnscentedKalmanFilter (MerweScaledSigmaPoints, same alpha/beta/kappa) with plain
     numpy ``fx`` (the Taylor transition) and ``hx`` (the predicted pulse time of the associated source
-    and slit, :func:`filters.sequential.transit_residual` with numpy), driven pulse by pulse over the
+    and slit, :func:`spintrack.filters.scanner.sequential.transit_residual` with numpy), driven pulse by pulse over the
     pulses our UKF associated, same initial state, process and timing noise. Returns its updates per
     second, ours (all pulses and association included, per associated pulse) and the two final
     estimates' difference in our sigmas. ``alpha``: the peer's sigma-point spread (default ours,
@@ -221,7 +221,7 @@ def filterpy_peer(sp, tape, cfg, initial, alpha=None):
     sigma."""
     from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 
-    from filters import sequential as sq
+    from spintrack.filters.scanner import sequential as sq
 
     tr = sp["ukf_tracker"]
     f = tr.filter
@@ -285,10 +285,10 @@ def scan_speed(seed=7, repeats=10, n_sets=(4, 8)):
     after its warm-up) and the load average at the time; its agreement with the per-pulse engine on the same
     tape: max |scan - per-pulse| / sigma over the free parameters and the rows associated differently. The
     timed region ends with :func:`track_tape_scan`'s result; its Update records and its history are built
-    when first read (:class:`filters.scan_filter.LazyUpdates`, :class:`filters.sequential.LazyHistory`):
+    when first read (:class:`spintrack.filters.scanner.scan_engine.LazyUpdates`, :class:`spintrack.filters.scanner.sequential.LazyHistory`):
     ``pulses_per_s_records`` includes building both."""
-    from filters import scan_filter as sf
-    from filters import sequential as sq
+    from spintrack.filters.scanner import scan_engine as sf
+    from spintrack.filters.scanner import sequential as sq
 
     out = {}
     for ns in n_sets:
@@ -384,7 +384,7 @@ def bench_sequential():
         rows.append((f"Tracking speed, whole tape, scan engine ({ns} sets; EKF / UKF)",
                      f"{e['pulses_per_s']:.0f} / {u['pulses_per_s']:.0f} pulses/s (best of 10; median "
                      f"{e['pulses_per_s_median']:.0f} / {u['pulses_per_s_median']:.0f})",
-                     f"filters.scan_filter, association and sky included, initialisation excluded; with the "
+                     f"spintrack.filters.scanner.scan_engine, association and sky included, initialisation excluded; with the "
                      f"Update records and the history built {e['pulses_per_s_records']:.0f} / "
                      f"{u['pulses_per_s_records']:.0f}; CPU time "
                      f"{e['pulses_per_s_cpu']:.0f} / {u['pulses_per_s_cpu']:.0f}, per-pulse engine in the same run "

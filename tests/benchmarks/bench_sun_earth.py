@@ -17,8 +17,8 @@ import numpy as np
 
 
 def _direct_success(n=2000, seed=1):
-    from filters.moore_direct import RotationData, separation_about_deg, solve_rotation
-    from models.frames import angular_separation_deg
+    from spintrack.filters.explorer.moore_direct import RotationData, separation_about_deg, solve_rotation
+    from spintrack.models.frames import angular_separation_deg
 
     rng = np.random.default_rng(seed)
     found, reasons = 0, {}
@@ -44,11 +44,11 @@ def _direct_success(n=2000, seed=1):
 
 
 def _basin(offsets=(5, 10, 20, 30, 40, 50, 60), trials=4, seed=3):
-    from filters import sun_earth_observations as seo
-    from filters.config import load_config
-    from models.attitude_explorer import ExplorerSpin
-    from models.frames import angular_separation_deg, xi_from_axis
-    from models.paths import data_dir
+    from spintrack.filters.explorer import observations as seo
+    from spintrack.filters.io.config import load_config
+    from spintrack.models.attitude_explorer import ExplorerSpin
+    from spintrack.models.frames import angular_separation_deg, xi_from_axis
+    from spintrack.models.paths import data_dir
     from tests.test_sun_earth_batch import FREE, TRUTH, simulate_tape
 
     config = load_config(data_dir() / "sensors" / "explorer11.toml")
@@ -81,12 +81,12 @@ def _basin(offsets=(5, 10, 20, 30, 40, 50, 60), trials=4, seed=3):
 
 
 def _one_day(seed=7):
-    from filters import batch
-    from filters import sun_earth_observations as seo
-    from filters.config import load_config
-    from models.attitude_explorer import ExplorerSpin, explorer_params
-    from models.frames import angular_separation_deg
-    from models.paths import data_dir
+    from spintrack.filters.estimation import batch
+    from spintrack.filters.explorer import observations as seo
+    from spintrack.filters.io.config import load_config
+    from spintrack.models.attitude_explorer import ExplorerSpin, explorer_params
+    from spintrack.models.frames import angular_separation_deg
+    from spintrack.models.paths import data_dir
     from tests.test_sun_earth_batch import simulate_tape
 
     config = load_config(data_dir() / "sensors" / "explorer11.toml")

@@ -42,8 +42,8 @@ def _axis_track(res, truth, t_marks):
 
 
 def _case(precession_deg_day, seed=7):
-    from filters.consistency import mean_bounds95
-    from filters.sun_earth_filter import DEFAULT_FREE, SunEarthSettings, consistency, state_errors, track_rows
+    from spintrack.filters.estimation.consistency import mean_bounds95
+    from spintrack.filters.explorer.sun_earth_filter import (DEFAULT_FREE, SunEarthSettings, consistency, state_errors, track_rows)
     from tests import test_sun_earth_filter as T
 
     settings = SunEarthSettings()
@@ -93,7 +93,7 @@ def multi_seed_nees(precession_deg_day, n_seeds=20, kind="ekf"):
     """Final NEES over ``n_seeds`` independent seeded records (3 orbits each, truth drawn from the
     filter's process model, initial state from its prior): the mean against the two-sided 95 %
     bounds of a mean of chi2(6) (scipy.stats.chi2), the issue's NEES test."""
-    from filters.consistency import mean_bounds95
+    from spintrack.filters.estimation.consistency import mean_bounds95
     from tests import test_sun_earth_filter as T
 
     final = []
@@ -107,7 +107,7 @@ def multi_seed_nees(precession_deg_day, n_seeds=20, kind="ekf"):
 
 
 def bench_sun_earth_filter():
-    from filters.sun_earth_filter import DEFAULT_FREE, SunEarthSettings, track_rows
+    from spintrack.filters.explorer.sun_earth_filter import DEFAULT_FREE, SunEarthSettings, track_rows
     from tests import test_sun_earth_filter as T
 
     # warm-up: compile the EKF and UKF kernels on a short run

@@ -33,8 +33,8 @@ def best_of(fn, repeats=5):
 
 
 def bench_catalog():
-    from models import catalog
-    from models.catalog import load_bright_stars
+    from spintrack.models import catalog
+    from spintrack.models.catalog import load_bright_stars
 
     def from_disk():                      # a new process: the .npz cache, not this process's memo
         catalog._MEMO.clear()
@@ -58,8 +58,8 @@ def bench_catalog():
 
 
 def bench_simulation():
-    from filters.scenarios import load_scenario
-    from models.simulator import simulate
+    from spintrack.filters.io.scenarios import load_scenario
+    from spintrack.models.simulator import simulate
 
     scenario = dataclasses.replace(load_scenario("ats3-day269"), n_sets=4)  # 4 x 25 = 100 scans
     simulate(dataclasses.replace(scenario, n_sets=1), 0)  # warm-up (jit)
@@ -72,8 +72,8 @@ def bench_simulation():
 def bench_transits():
     from scipy.optimize import brentq
 
-    from models.frames import B_matrix, H_matrix, ra_dec_to_axis, slit_rho_deg
-    from models.sensors.slit_scanner import SlitScanner
+    from spintrack.models.frames import B_matrix, H_matrix, ra_dec_to_axis, slit_rho_deg
+    from spintrack.models.sensors.slit_scanner import SlitScanner
 
     p = dict(xi1_deg=179.34523, xi2_deg=-0.80512, s0_deg=-96.22028, sdot_deg_s=636.94307, sddot_deg_s2=1.3682e-4,
              sdddot_deg_s3=2.232e-9, gamma_deg=-11.102, sigma_deg=84.20411, epsilon_deg=0.38259)
@@ -110,7 +110,7 @@ def bench_transits():
 
 
 def bench_tape():
-    from filters.tape import Tape, read_tape, write_tape
+    from spintrack.filters.io.tape import Tape, read_tape, write_tape
 
     n = 200_000
     rng = np.random.default_rng(1)

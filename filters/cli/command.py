@@ -1,0 +1,66 @@
+"""The ``spintrack`` command (spec/cli.md).
+
+Exit status 0 on success, 2 for bad input or usage (a message naming file,
+line and reason on standard error), 1 for anything else. Outputs are written
+atomically, so a failed run leaves no partial file.
+
+Heavy modules (jax, skyfield) are imported inside the commands, so
+``spintrack --help`` starts quickly.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+
+from spintrack.filters.cli import demo, export, identify, navigate, report, simulate, solve, track
+from spintrack.filters.cli.common import EXIT_FAILURE, EXIT_INPUT, UsageError
+
+COMMANDS = (simulate, demo, identify, solve, track, report, navigate, export)
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="spintrack",
+        description="Attitude of a spinning spacecraft from sensor transit times (ATS-III SCNS).",
+        epilog="Formats: docs/formats.md. Examples: docs/cli.md.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+
+    # Every command lives in its own module, spintrack/filters/cli/<name>.py, with
+    # ``register(subparsers)`` (importing them must not import jax).
+    for module in COMMANDS:
+        module.register(sub)
+    return parser
+
+
+def main(argv=None) -> int:
+    parser = _parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # argparse: 2 for usage errors, 0 for --help
+        return int(exc.code or 0)
+    from spintrack.models.errors import InputError
+
+    args.dispatch = main          # a command that runs others (demo) calls back through the parser
+    try:
+        return int(args.func(args) or 0)
+    except InputError as exc:
+        print(f"spintrack: error: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    except UsageError as exc:
+        print(f"spintrack: error: {exc}", file=sys.stderr)
+        return EXIT_INPUT
+    except KeyboardInterrupt:
+        print("spintrack: interrupted", file=sys.stderr)
+        return EXIT_FAILURE
+    except Exception as exc:  # noqa: BLE001 - the last line of defence
+        print(f"spintrack: internal error: {type(exc).__name__}: {exc}", file=sys.stderr)
+        return EXIT_FAILURE
+
+
+# ----------------------------------------------------------------- commands
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

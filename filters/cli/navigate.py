@@ -1,0 +1,535 @@
+"""``spintrack navigate`` and ``spintrack simulate-nav``: orbit from Moon egress transits (issue 6).
+
+::
+
+    spintrack simulate-nav --seed N --out DIR [--interval 120] [--sigma-us 5] [--biases]
+                           [--stars] [--days N] [--noise-rate 20]
+    spintrack navigate TAPES... --config CFG --out ORBIT.json [--truth TRUTHS...]
+                       [--epoch ISO] [--start x,y,z,vx,vy,vz] [--corrections] [--correction-apriori-us S]
+                       [--arc-extension] [--sigma-us 5] [--quiet]
+
+``simulate-nav`` writes the 25 Sept - 3 Oct 1968 Moon sightings
+(Table 4-VIII windows) made on a propagated orbit
+(:mod:`spintrack.models.orbit.simulate_nav`): one ``spintrack-tape/1`` per day
+(``moon-<date>.csv``, Moon pulses: centre = trailing edge - width/2)
+and its ``spintrack-truth/1`` (``moon-<date>.truth.json``) with per-row
+labels, per-set attitudes (``set_attitudes``) and the true orbit
+(``orbit``).  With ``--stars`` the tapes also hold the star pulses of each
+data set (:func:`star_pulses`: Hipparcos stars to V 4 through the
+detection model of :mod:`spintrack.models.simulator`, 30 us timing noise, the +-25
+deg of scan about the Moon blanked, Poisson noise pulses) and ``DIR``
+gets ``nav-config.toml``, the configuration of the simulated instrument
+(Day 270 slit angles), so that ``navigate`` can run without ``--truth``.
+
+``navigate`` reads the tapes and, for each tape:
+
+- with ``--truth`` (one per tape, same order): the labels (which pulses are
+  Moon egresses, which slit) and the attitude of each data set are taken
+  from the truth files;
+- without it: the tape is identified (:func:`spintrack.filters.identify.scat.identify_tape`,
+  which labels the Moon's trailing-edge egress), then each identified data
+  set's attitude is solved by batch least squares on its star transits
+  (:func:`spintrack.filters.estimation.batch.solve`, free parameters from the configuration's
+  ``[solve] free``, starting from the set's identification, 2-sigma
+  rejection as ``spintrack solve``), and the Moon egresses labelled by the
+  identification in the sets with a converged solution are kept.
+
+The trailing edge is ``t + width/2``.  It then runs
+:func:`spintrack.filters.navigation.differential_correction.solve_orbit` and writes ``spintrack-orbit/1``
+(docs/formats.md) with ``labels_from``/``attitude_from`` saying which way
+was taken and, without ``--truth``, a per-tape summary of the
+identification and attitude solutions.  Importing this module does not
+import jax.
+"""
+from __future__ import annotations
+
+import json
+import sys
+
+from spintrack.filters.cli.common import EXIT_OK, UsageError
+
+ORBIT_FORMAT = "spintrack-orbit/1"
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "navigate", help="orbit (state at epoch, covariance) from Moon trailing-edge transits",
+        description="Batch differential correction of the spacecraft state from Moon egress transits "
+                    "(seed 001, Chapter 4); labels and per-set attitudes from --truth, else from the tapes "
+                    "(identification, then a batch attitude solution per data set).")
+    p.add_argument("tapes", nargs="+", help="transit tapes (spintrack-tape/1), one per day")
+    p.add_argument("--config", required=True, help="configuration (TOML)")
+    p.add_argument("--out", required=True, help="output orbit solution (JSON, spintrack-orbit/1)")
+    p.add_argument("--truth", nargs="+",
+                   help="per tape, a spintrack-truth/1 with row labels and set_attitudes (default: identify "
+                        "each tape and solve each data set's attitude from its stars)")
+    p.add_argument("--epoch", help="orbit epoch, UTC ISO 8601 (default: 00:00 UTC of the first tape's day)")
+    p.add_argument("--start", help="a-priori state x,y,z,vx,vy,vz (GCRS km, km/s); default: the configured "
+                                   "geostationary longitude")
+    p.add_argument("--corrections", action="store_true", help="estimate per-(day, slit) time corrections")
+    p.add_argument("--correction-apriori-us", type=float, help="a-priori sigma of the corrections (us)")
+    p.add_argument("--arc-extension", action="store_true", help="add the days one at a time (long gaps)")
+    p.add_argument("--sigma-us", type=float, default=5.0, help="timing sigma of a Moon egress (default 5 us)")
+    p.add_argument("--quiet", action="store_true", help="no summary on standard error")
+    p.set_defaults(func=cmd_navigate)
+
+    p = subparsers.add_parser(
+        "simulate-nav", help="simulate the 1968 Moon-navigation sightings on a propagated orbit",
+        description="Moon egress tapes and truths for 25 Sept - 3 Oct 1968 (Table 4-VIII windows).")
+    p.add_argument("--seed", type=int, required=True, help="random seed")
+    p.add_argument("--out", required=True, help="output directory")
+    p.add_argument("--interval", type=float, default=120.0, help="seconds between data sets (default 120)")
+    p.add_argument("--sigma-us", type=float, default=5.0, help="timing noise (default 5 us)")
+    p.add_argument("--biases", action="store_true", help="apply Table 4-IX's corrections as true biases")
+    p.add_argument("--stars", action="store_true",
+                   help="also write each data set's star and noise pulses, and nav-config.toml (for navigate "
+                        "without --truth)")
+    p.add_argument("--days", type=int, help="only the first N days of the arc (default: all eight)")
+    p.add_argument("--noise-rate", type=float, default=20.0, help="noise pulses per second with --stars (default 20)")
+    p.add_argument("--scenario", choices=("moon", "probe"), default="moon",
+                   help="moon: the 1968 Moon arc (default); probe: the Table 4-IV/4-V ejected probe "
+                        "(docs/probe-navigation.md)")
+    p.add_argument("--table", choices=("4-IV", "4-V"), default="4-IV", help="probe geometry (with --scenario probe)")
+    p.add_argument("--quiet", action="store_true")
+    p.set_defaults(func=cmd_simulate_nav)
+
+
+def _read_json(path):
+    from spintrack.models.errors import read_json
+
+    return read_json(path)
+
+
+NAV_CONFIG = """# The instrument of `spintrack simulate-nav --stars` (models/orbit/simulate_nav.py):
+# ATS-III slit scanner with the Day 270 slit angles (Table 3-VI) the simulation uses.
+[sensor]
+type = "slit-scanner"
+gamma_deg = {gamma_deg}
+sigma_deg = {sigma_deg}
+epsilon_deg = {epsilon_deg}
+slit_width_arcmin = 7.6
+field_halfwidth_deg = 15.0
+transit_sigma_us = {sigma_us}
+optical_axis_offset_deg = 19.90
+
+[search]
+period_min_s = 0.5648
+period_max_s = 0.5658
+magnitude_limit = 4.0
+
+[apriori]
+spin_axis_ra_deg = 220.0
+spin_axis_dec_deg = -89.0
+
+[solve]
+free = ["xi1_deg", "xi2_deg", "s0_deg", "sdot_deg_s"]
+
+[spacecraft]
+longitude_deg = -47.0
+"""
+
+
+def set_windows(scenario) -> dict:
+    """{set_key: (date, t0, t1)}: the data sets of :func:`spintrack.models.orbit.simulate_nav.simulate_moon_navigation`
+    (same order and numbering: ``scans_per_set`` periods every ``set_interval_s`` in each window)."""
+    import numpy as np
+
+    from spintrack.models.orbit.simulate_nav import TABLE_4_III_FIRST
+
+    out, key = {}, 0
+    for date, h0, h1 in scenario.windows:
+        length = scenario.scans_per_set * 360.0 / TABLE_4_III_FIRST[date][2]
+        starts = np.arange(h0 * 3600.0, h1 * 3600.0 - length + 1e-9, scenario.set_interval_s)
+        if starts.size == 0:
+            starts = np.array([h0 * 3600.0])
+        for t0 in starts:
+            key += 1
+            out[key] = (date, float(t0), float(t0 + length))
+    return out
+
+
+def star_pulses(sim, scenario, rng, noise_rate_hz=20.0, sigma_us=30.0, moon_blank_halfwidth_deg=25.0,
+                magnitude_limit=4.0):
+    """Star and noise pulses of every data set of a :class:`spintrack.models.orbit.simulate_nav.NavSimulation`.
+
+    As :func:`spintrack.models.simulator.simulate` (its :class:`~spintrack.models.simulator.DetectionModel`, widths, noise
+    pulses) but seen from the simulation's propagated orbit, in the Earth's shadow (no Sun pulses),
+    with the +-``moon_blank_halfwidth_deg`` of scan about the Moon's azimuth lost (Ch. 4 II.B.1).
+    Returns ``{set_key: dict(t, width, source, slit, t_true)}`` (source None for noise).
+    """
+    import numpy as np
+
+    from spintrack.models import catalog as catalog_mod
+    from spintrack.models import ephemeris as eph
+    from spintrack.models.attitude import FixedAxis
+    from spintrack.models.orbit.integrate import interpolate_state
+    from spintrack.models.orbit.simulate_nav import tdb_seconds_after
+    from spintrack.models.simulator import DetectionModel, _spin_frame_azimuth_deg, _wrap180
+    from spintrack.models.sensors.slit_scanner import SlitScanner
+    from spintrack.models.timescales import time_from_utc
+
+    sensor, detection = SlitScanner(), DetectionModel()
+    stars = catalog_mod.load_bright_stars(magnitude_limit)
+    epoch = time_from_utc(sim.orbit_epoch_utc)
+    windows = set_windows(scenario)
+    out = {}
+    band_cache = {}
+    for key, params in sim.attitude_true.items():
+        date, t0, t1 = windows[key]
+        tape_epoch = sim.tape_epoch[date]
+        mid = 0.5 * (t0 + t1)
+        t_mid = time_from_utc(tape_epoch, mid)
+        x = np.asarray(interpolate_state(sim.truth_trajectory, float(tdb_seconds_after(epoch, t_mid))))
+        if date not in band_cache:
+            axis = FixedAxis.spin_axis(params)
+            icrs = stars.directions_icrs(float(t_mid.tt))
+            zen = np.degrees(np.arccos(np.clip(icrs @ np.asarray(axis), -1, 1)))
+            centre = sensor.field_centre_zenith_deg(float(params["sigma_deg"]))
+            band = stars.select(np.abs(zen - centre) <= sensor.field_halfwidth_deg + 2.0)
+            band_cache[date] = (band, catalog_mod.to_skyfield_stars(band))
+        band, band_sky = band_cache[date]
+        dirs = np.atleast_2d(eph.apparent_star_directions(band_sky, t_mid, x[:3], x[3:]))
+        mags = np.asarray(band.instrument_mag, dtype=float)
+        names = band.names()
+        moon_unit, _ = eph.apparent_body("moon", time_from_utc(tape_epoch, np.array([mid])), x[:3], x[3:])
+        blank = np.abs(_wrap180(_spin_frame_azimuth_deg(params, dirs)
+                                - _spin_frame_azimuth_deg(params, moon_unit[:1])[0])) < moon_blank_halfwidth_deg
+        tr = sensor.predict_transits(params, dirs, t0, t1)
+        p_det = np.where(blank[tr["source"]], 0.0, detection.probability(mags[tr["source"]], tr["off_axis_deg"]))
+        idx = np.nonzero(rng.random(p_det.shape) < p_det)[0]
+        t_true = tr["t"][idx]
+        t_meas = t_true + rng.normal(0.0, sigma_us * 1e-6, idx.size)
+        width = np.abs(tr["width_s"][idx] * (1.0 + 0.05 * rng.standard_normal(idx.size)))
+        n_noise = rng.poisson(noise_rate_hz * (t1 - t0))
+        t_noise = rng.uniform(t0, t1, n_noise)
+        w_noise = 180e-6 * np.exp(0.35 * rng.standard_normal(n_noise))
+        out[key] = {"t": np.concatenate([t_meas, t_noise]), "width": np.concatenate([width, w_noise]),
+                    "source": [names[i] for i in tr["source"][idx]] + [None] * n_noise,
+                    "slit": np.concatenate([tr["slit"][idx], np.zeros(n_noise, dtype=np.int64)]),
+                    "t_true": np.concatenate([t_true, np.full(n_noise, np.nan)])}
+    return out
+
+
+def cmd_simulate_nav(args) -> int:
+    if getattr(args, "scenario", "moon") == "probe":
+        return cmd_simulate_probe(args)
+    from pathlib import Path
+
+    import numpy as np
+
+    from spintrack.models.atomic import write_text
+    from spintrack.filters.cli.common import EXIT_OK as ok
+    from spintrack.filters.io.tape import TAPE_FORMAT, Tape, format_tape
+    from spintrack.models.orbit.simulate_nav import (ARC_1968, SLIT_DAY270, TABLE_4_IX_US, NavScenario, simulate_moon_navigation)
+
+    biases = None
+    if args.biases:
+        biases = {(d, s + 1): v[s] for d, v in TABLE_4_IX_US.items() for s in range(3) if v[s] is not None}
+    windows = ARC_1968
+    if args.days is not None:
+        if not 1 <= args.days <= len(ARC_1968):
+            raise UsageError(f"--days must be 1..{len(ARC_1968)}")
+        windows = ARC_1968[:args.days]
+    scenario = NavScenario(windows=windows, set_interval_s=args.interval, sigma_us=args.sigma_us, biases_us=biases)
+    sim = simulate_moon_navigation(scenario, args.seed)
+    stars = star_pulses(sim, scenario, np.random.default_rng([args.seed, 1]), noise_rate_hz=args.noise_rate) \
+        if args.stars else {}
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    outputs = []
+    n_star = 0
+    for date, epoch in sim.tape_epoch.items():
+        rows = np.nonzero(sim.date == date)[0]
+        keys = sorted(set(int(k) for k in sim.set_key[rows]) | {k for k in stars if k in sim.attitude_true
+                                                                  and set_windows(scenario)[k][0] == date})
+        local = {k: i + 1 for i, k in enumerate(keys)}
+        cols = {"set": [local[int(k)] for k in sim.set_key[rows]], "t": list(sim.t[rows] - 0.5 * sim.width_s[rows]),
+                "width": list(sim.width_s[rows]), "source": ["Moon"] * rows.size, "slit": list(sim.slit[rows]),
+                "t_true": list(sim.t_true[rows])}
+        for k in keys:
+            st = stars.get(k)
+            if st is None:
+                continue
+            n_star += int(sum(1 for x in st["source"] if x))
+            cols["set"] += [local[k]] * st["t"].size
+            cols["t"] += list(st["t"])      # a star's pulse centre is its transit time
+            cols["width"] += list(st["width"])
+            cols["source"] += st["source"]
+            cols["slit"] += list(st["slit"])
+            cols["t_true"] += list(st["t_true"])
+        order = np.lexsort((np.asarray(cols["t"]), np.asarray(cols["set"])))
+        col = {k: [v[i] for i in order] for k, v in cols.items()}
+        n = len(order)
+        tape = Tape(epoch=epoch, metadata={"format": TAPE_FORMAT, "epoch": epoch, "spacecraft": "ATS-3",
+                                           "sensor": "slit-scanner", "scenario": "moon-navigation-1968"},
+                    set_id=np.asarray(col["set"], dtype=np.int64), t=np.asarray(col["t"], dtype=float),
+                    kind=np.array(["pulse"] * n), width=np.asarray(col["width"], dtype=float),
+                    amplitude=np.full(n, np.nan))
+        truth = {"format": "spintrack-truth/1", "scenario": "moon-navigation-1968", "epoch": epoch, "frame": "ICRF",
+                 "model": "fixed-axis", "seed": int(args.seed), "moon_sigma_us": args.sigma_us,
+                 "set_attitudes": [{"set": local[k], **sim.attitude_true[k]} for k in keys],
+                 "orbit": {"epoch": sim.orbit_epoch_utc, "frame": "GCRS", "time_scale": "TDB",
+                           "r_km": sim.truth_state[:3].tolist(), "v_km_s": sim.truth_state[3:].tolist()},
+                 "rows": [{"source": src, "slit": int(sl), "t_true": (None if not np.isfinite(tt) else float(tt))}
+                          for src, sl, tt in zip(col["source"], col["slit"], col["t_true"])]}
+        if args.stars:
+            truth["transit_sigma_us"] = 30.0
+            truth["noise_rate_hz"] = args.noise_rate
+        outputs.append((out / f"moon-{date}.csv", format_tape(tape)))
+        outputs.append((out / f"moon-{date}.truth.json", json.dumps(truth, indent=1) + "\n"))
+    if args.stars:
+        outputs.append((out / "nav-config.toml", NAV_CONFIG.format(sigma_us=30.0, **SLIT_DAY270)))
+    for path, text in outputs:
+        write_text(path, text)
+    if not args.quiet:
+        extra = f", {n_star} star pulses" if args.stars else ""
+        print(f"simulate-nav: {len(sim)} Moon egress transits{extra} on {len(sim.tape_epoch)} days -> {out}/",
+              file=sys.stderr)
+    return ok
+
+
+def _moon_rows_from_truth(path, tape, tpath, sensor):
+    """Moon egress rows of one tape with labels and per-set attitudes from its truth file."""
+    import numpy as np
+
+    from spintrack.models.errors import InputError
+    from spintrack.models.orbit.measurements import ATTITUDE_KEYS
+
+    doc = _read_json(tpath)
+    if doc.get("format") != "spintrack-truth/1" or not isinstance(doc.get("rows"), list):
+        raise InputError(tpath, None, "not a spintrack-truth/1 document with rows")
+    if len(doc["rows"]) != len(tape):
+        raise InputError(tpath, None, f"truth has {len(doc['rows'])} rows, the tape {len(tape)}")
+    atts = {int(a["set"]): a for a in doc.get("set_attitudes", [])}
+    rows = []
+    for i, row in enumerate(doc["rows"]):
+        if row.get("source") != "Moon" or tape.kind[i] != "pulse":
+            continue
+        sid = int(tape.set_id[i])
+        if sid not in atts:
+            raise InputError(tpath, None, f"no set_attitudes entry for set {sid}")
+        if not np.isfinite(tape.width[i]):
+            raise InputError(path, None, f"Moon pulse in row {i + 1} has no width (trailing edge = t + width/2)")
+        rows.append((i, int(row["slit"]), sid, [float(atts[sid][k]) for k in ATTITUDE_KEYS]))
+    return rows, {"attitude_from": "truth", "labels_from": "truth"}
+
+
+def _moon_rows_from_tape(path, tape, config):
+    """Moon egress rows of one tape: identification labels, per-set batch attitudes from the stars."""
+    import numpy as np
+
+    from spintrack.filters.estimation import batch
+    from spintrack.filters.identify.starting_values import starting_values
+    from spintrack.models.errors import InputError
+    from spintrack.filters.identify.scat import identify_tape
+    from spintrack.models.attitude import FixedAxis
+    from spintrack.models.orbit.measurements import ATTITUDE_KEYS
+
+    ident = identify_tape(tape, config)
+    if not ident.identified:
+        raise InputError(path, None, f"identification failed: {ident.reason or ident.status}")
+    free = list(config.solve.free)
+    unknown = [f for f in free if f not in batch.model_parameters(FixedAxis)]
+    if unknown:
+        raise InputError(config.path, None, f"[solve] free: unknown parameter(s) {', '.join(unknown)}")
+    obs = batch.observations_from_labels(tape, ident.source, ident.slit, config, frame="ICRF")
+    atts, summary = {}, []
+    for rep in ident.sets:
+        sid = int(rep["set"])
+        if "attitude" not in rep:
+            summary.append({"set": sid, "status": rep["status"]})
+            continue
+        sel = obs.set_id == sid
+        if int(sel.sum()) < len(free) + 3:
+            summary.append({"set": sid, "status": f"only {int(sel.sum())} star transits"})
+            continue
+        ident_set = type(ident)(ident.source, ident.slit, ident.period_s, dict(rep["attitude"]))
+        start = starting_values(obs.select(sel), config, FixedAxis, ident_set, None, free)
+        sol = batch.solve(obs.select(sel), start, free, sigma_us=config.sensor.transit_sigma_us, reject_k=2.0)
+        ok = bool(sol.converged) and np.all(np.isfinite([sol.parameters[k] for k in ATTITUDE_KEYS]))
+        summary.append({"set": sid, "status": "solved" if ok else f"attitude not converged: {sol.reason}",
+                        "n_stars": int(sol.n_used), "rms_residual_us": float(sol.rms_residual_us)})
+        if ok:
+            atts[sid] = [float(sol.parameters[k]) for k in ATTITUDE_KEYS]
+    rows = []
+    for i, (src, sl) in enumerate(zip(ident.source, ident.slit)):
+        if src != "Moon" or tape.kind[i] != "pulse":
+            continue
+        sid = int(tape.set_id[i])
+        if sid in atts and np.isfinite(tape.width[i]) and int(sl) in (1, 2, 3):
+            rows.append((i, int(sl), sid, atts[sid]))
+    info = {"attitude_from": "stars (batch per set)", "labels_from": "identification",
+            "identification": ident.status, "sets": summary}
+    return rows, info
+
+
+def cmd_navigate(args) -> int:
+    import numpy as np
+
+    from spintrack.filters.navigation import differential_correction as N
+    from spintrack.models.atomic import write_text
+    from spintrack.filters.io.config import load_config
+    from spintrack.models.errors import InputError
+    from spintrack.filters.io.tape import read_tape
+    from spintrack.models.orbit.geostationary import geostationary_state
+    from spintrack.models.orbit.measurements import ATTITUDE_KEYS
+    from spintrack.models.orbit.simulate_nav import tdb_seconds_after
+    from spintrack.models.sensors.slit_scanner import SlitScanner
+    from spintrack.models.timescales import time_from_utc
+
+    if args.truth is not None and len(args.truth) != len(args.tapes):
+        raise UsageError(f"--truth: {len(args.truth)} files for {len(args.tapes)} tapes (one per tape)")
+    config = load_config(args.config)
+    sensor = SlitScanner(slit_width_arcmin=config.sensor.slit_width_arcmin,
+                         field_halfwidth_deg=config.sensor.field_halfwidth_deg,
+                         optical_axis_offset_deg=config.sensor.optical_axis_offset_deg)
+    tapes = [read_tape(p) for p in args.tapes]
+    epoch_iso = args.epoch or (tapes[0].epoch[:10] + "T00:00:00Z")
+    try:
+        epoch = time_from_utc(epoch_iso)
+    except Exception as exc:  # noqa: BLE001
+        raise UsageError(f"--epoch: cannot read {epoch_iso!r} ({exc})") from None
+    cols = {k: [] for k in ("t", "tau", "slit", "att", "zeta", "day", "set")}
+    per_tape = []
+    for n_tape, (path, tape) in enumerate(zip(args.tapes, tapes)):
+        if args.truth is not None:
+            rows, info = _moon_rows_from_truth(path, tape, args.truth[n_tape], sensor)
+        else:
+            rows, info = _moon_rows_from_tape(path, tape, config)
+        per_tape.append({"tape": path, "n_moon": len(rows), **{k: v for k, v in info.items()
+                                                                 if k not in ("attitude_from", "labels_from")}})
+        t_tape = []
+        for i, slit, sid, att in rows:
+            t_tape.append(tape.t[i] + 0.5 * tape.width[i])
+            cols["slit"].append(slit)
+            cols["att"].append(att)
+            cols["zeta"].append(sensor.half_width_rad(att[ATTITUDE_KEYS.index("sigma_deg")]))
+            cols["day"].append(tape.epoch[:10])
+            cols["set"].append(n_tape * 100000 + sid)
+        cols["t"].extend(t_tape)
+        if t_tape:
+            cols["tau"].extend(tdb_seconds_after(epoch, time_from_utc(tape.epoch, np.asarray(t_tape))))
+    if len(cols["t"]) < 7:
+        raise InputError(args.tapes[0], None, f"only {len(cols['t'])} labelled Moon egress transits")
+    obs = N.NavObservations(cols["t"], cols["tau"], cols["slit"], np.asarray(cols["att"]), cols["zeta"], cols["day"],
+                            cols["set"], args.sigma_us)
+    if np.min(obs.tau_s) < 0:
+        raise UsageError(f"--epoch {epoch_iso} is after the first transit")
+    if args.start:
+        try:
+            start = np.array([float(v) for v in args.start.split(",")])
+        except ValueError:
+            raise UsageError("--start needs six numbers x,y,z,vx,vy,vz") from None
+        if start.size != 6:
+            raise UsageError("--start needs six numbers x,y,z,vx,vy,vz")
+    else:
+        start = geostationary_state(epoch, config.spacecraft.longitude_deg)
+    sol = N.solve_orbit(obs, start, epoch, estimate_corrections=args.corrections,
+                        correction_apriori_us=args.correction_apriori_us, arc_extension=args.arc_extension)
+    source = "truth" if args.truth is not None else None
+    extra = {"labels_from": source or "identification", "attitude_from": source or "stars (batch per set)",
+             "tapes": list(args.tapes), "a_priori_state": start.tolist()}
+    if args.truth is None:
+        extra["per_tape"] = per_tape
+    doc = orbit_document(sol, epoch_iso, extra=extra)
+    write_text(args.out, json.dumps(doc, indent=1) + "\n")
+    if not args.quiet:
+        s = sol.sigma
+        if args.truth is None:
+            for pt in per_tape:
+                n_ok = sum(1 for x in pt["sets"] if x["status"] == "solved")
+                print(f"navigate: {pt['tape']}: {pt['identification']}, {n_ok} of {len(pt['sets'])} set attitudes "
+                      f"from the stars, {pt['n_moon']} Moon egresses", file=sys.stderr)
+        print(f"navigate: {sol.n_used} Moon transits on {len(set(obs.day))} days, rms {sol.rms_residual_us:.2f} us, "
+              f"{sol.iterations} iterations, {'converged' if sol.converged else 'NOT converged: ' + sol.reason}, "
+              f"{sol.elapsed_s:.1f} s", file=sys.stderr)
+        print(f"  r = {np.array2string(sol.state[:3], precision=3)} km  sigma {np.array2string(s[:3], precision=3)} km",
+              file=sys.stderr)
+        print(f"  v = {np.array2string(sol.state[3:6], precision=6)} km/s sigma {np.array2string(s[3:6], precision=6)}",
+              file=sys.stderr)
+    return EXIT_OK
+
+
+def orbit_document(sol, epoch_iso, extra=None) -> dict:
+    """The ``spintrack-orbit/1`` JSON body of an :class:`spintrack.filters.navigation.differential_correction.OrbitSolution`."""
+    import numpy as np
+
+    sig = sol.sigma
+    doc = {
+        "format": ORBIT_FORMAT,
+        "epoch": epoch_iso,
+        "time_scale": "TDB",
+        "frame": "GCRS",
+        "method": "batch-differential-correction",
+        "state": {"r_km": sol.state[:3].tolist(), "v_km_s": sol.state[3:6].tolist()},
+        "sigma": {"r_km": sig[:3].tolist(), "v_km_s": sig[3:6].tolist()},
+        "parameters": list(sol.names),
+        "values": sol.values.tolist(),
+        "covariance": np.asarray(sol.covariance).tolist(),
+        "variance_factor": sol.variance_factor,
+        "corrections_us": [{"day": str(d), "slit": int(s), "value": v, "sigma": e}
+                           for (d, s), (v, e) in sol.corrections_us.items()],
+        "rms_residual_us": sol.rms_residual_us,
+        "n_used": sol.n_used,
+        "iterations": sol.iterations,
+        "converged": bool(sol.converged),
+        "reason": sol.reason,
+        "force_model": "EGM96 4x4, DE421 Sun and Moon, cannonball SRP A/m 0.01 m^2/kg with conical shadow",
+    }
+    if sol.probe_direction_deg is not None:
+        doc["probe_ejection_deg"] = {"ra": sol.probe_direction_deg[0], "dec": sol.probe_direction_deg[1]}
+    doc.update(extra or {})
+    return doc
+
+
+def cmd_simulate_probe(args) -> int:
+    """``spintrack simulate-nav --scenario probe``: one tape + truth of the Table 4-IV (or --table 4-V) probe.
+
+    Writes ``probe-<date>.csv`` (spintrack-tape/1: probe pulses, centre =
+    transit time, one set per data set) and ``probe-<date>.truth.json``
+    (spintrack-truth/1 with row labels ``source: "probe"``, per-set
+    attitudes, the orbit at ejection and the ejection direction).  Reads
+    ``args.seed``, ``args.out``, ``args.interval``, ``args.quiet`` and, if
+    present, ``args.sigma_us`` (default 40 here: the report's probe noise)
+    and ``args.table`` ("4-IV" or "4-V").
+    """
+    import json
+    import sys
+    from pathlib import Path
+
+    import numpy as np
+
+    from spintrack.models.atomic import write_text
+    from spintrack.filters.io.tape import TAPE_FORMAT, Tape, format_tape
+    from spintrack.models.orbit.simulate_probe import (simulate_probe_navigation, table_4_iv_scenario, table_4_v_scenario)
+
+    sigma = getattr(args, "sigma_us", None)
+    sigma = 40.0 if sigma is None or sigma == 5.0 else float(sigma)     # 5.0 is the Moon default of simulate-nav
+    common = dict(set_interval_s=float(getattr(args, "interval", 600.0) or 600.0), sigma_us=sigma)
+    table = getattr(args, "table", "4-IV") or "4-IV"
+    sc = table_4_v_scenario(**common) if table == "4-V" else table_4_iv_scenario(**common)
+    sim = simulate_probe_navigation(sc, int(args.seed))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    order = np.argsort(sim.t, kind="stable")
+    date = sim.ejection_utc[:10]
+    tape = Tape(epoch=sim.ejection_utc, metadata={"format": TAPE_FORMAT, "epoch": sim.ejection_utc,
+                                                  "spacecraft": "ATS-3", "sensor": "slit-scanner",
+                                                  "scenario": "probe-navigation-1968"},
+                set_id=sim.set_key[order], t=sim.t[order], kind=np.array(["pulse"] * order.size),
+                width=sim.width_s[order], amplitude=np.full(order.size, np.nan))
+    truth = {"format": "spintrack-truth/1", "scenario": "probe-navigation-1968", "epoch": sim.ejection_utc,
+             "frame": "ICRF", "model": "fixed-axis", "seed": int(args.seed), "probe_sigma_us": sigma,
+             "table": table, "set_attitudes": [{"set": k, **v} for k, v in sorted(sim.attitude_true.items())],
+             "orbit": {"epoch": sim.ejection_utc, "frame": "GCRS", "time_scale": "TDB", "force": sc.force,
+                       "r_km": sim.truth_state[:3].tolist(), "v_km_s": sim.truth_state[3:].tolist()},
+             "probe": {"speed_km_s": sim.speed_km_s, "ra_deg": sim.ejection_ra_deg, "dec_deg": sim.ejection_dec_deg,
+                       "azimuth_deg": sc.azimuth_deg, "elevation_deg": sc.elevation_deg},
+             "rows": [{"source": "probe", "slit": int(sim.slit[i]), "t_true": float(sim.t_true[i]),
+                       "distance_km": float(sim.distance_km[i])} for i in order]}
+    write_text(out / f"probe-{date}.csv", format_tape(tape))
+    write_text(out / f"probe-{date}.truth.json", json.dumps(truth, indent=1) + "\n")
+    if not getattr(args, "quiet", False):
+        print(f"simulate-nav --scenario probe: {len(sim)} probe transits (Table {table} geometry, {sigma:g} us) "
+              f"-> {out}/", file=sys.stderr)
+    return 0

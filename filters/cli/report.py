@@ -1,0 +1,64 @@
+"""``spintrack report``: figures and a Markdown summary of a solution (issue 8).
+
+::
+
+    spintrack report SOLUTION.json --tape TAPE --plots DIR [--config CFG]
+                     [--labels IDS.csv | --truth TRUTH.json] [--no-filter-rerun]
+
+Draws the PNG figures of :mod:`spintrack.filters.report.report` into ``DIR`` with
+``DIR/report.md`` linking them. The configuration defaults to the one the
+tape names in its ``config`` metadata (simulated tapes do). Labels come from
+``--labels``, ``--truth`` (which also adds the truth axis and NEES), else
+identification. Importing this module does not import jax or matplotlib.
+"""
+from __future__ import annotations
+
+import sys
+
+from spintrack.filters.cli.common import EXIT_OK, UsageError
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "report", help="residual, pulse-map, sky-track and consistency plots (PNG) with a Markdown summary",
+        description="Draw the figures of a solution (residuals per slit, mean residual per source and slit, "
+                    "folded pulse map, spin-axis track, and for filters NIS/NEES and whiteness) into a directory "
+                    "with report.md linking them.")
+    p.add_argument("solution", help="solution (spintrack-solution/1 JSON)")
+    p.add_argument("--tape", required=True, help="the tape the solution was computed from (spintrack-tape/1)")
+    p.add_argument("--plots", required=True, help="output directory for the PNG figures and report.md")
+    p.add_argument("--config", help="configuration (TOML); default: the one named in the tape's metadata")
+    p.add_argument("--labels", help="per-row labels CSV (columns source,slit); default: identification")
+    p.add_argument("--truth", help="simulation truth (spintrack-truth/1): labels, truth axis and NEES")
+    p.add_argument("--no-filter-rerun", action="store_true",
+                   help="filter solutions: skip re-running the filter for the per-update NIS series")
+    p.add_argument("--quiet", action="store_true", help="nothing on standard error but errors")
+    p.set_defaults(func=cmd_report)
+
+
+def cmd_report(args) -> int:
+    from pathlib import Path
+
+    from spintrack.filters.report import report
+    from spintrack.filters.io.solution import read_solution
+    from spintrack.filters.io.tape import read_tape
+
+    if args.labels and args.truth:
+        raise UsageError("give --labels or --truth, not both")
+    doc = read_solution(args.solution)
+    tape = read_tape(args.tape)
+    config = report.config_for(tape, args.config)
+    from spintrack.filters.cli.progress import stage
+
+    rerun = report.is_filter(doc) and not args.no_filter_rerun
+    what = ("labels" if args.labels or args.truth else "identification") + (", filter re-run" if rerun else "")
+    with stage(f"report: residuals ({what})", quiet=args.quiet):
+        inputs = report.gather(doc, tape, config, Path(args.tape).name, labels_path=args.labels,
+                               truth_path=args.truth, filter_series=not args.no_filter_rerun)
+    with stage("report: figures", total=6 if inputs.filter_series is not None else 4, quiet=args.quiet) as advance:
+        result = report.build_report(inputs, args.plots, progress=advance)
+    if not args.quiet:
+        names = ", ".join(p.name for p in result["figures"].values())
+        print(f"spintrack: report: {len(result['figures'])} figures ({names}) and {result['summary']}",
+              file=sys.stderr)
+    return EXIT_OK

@@ -1,0 +1,242 @@
+"""``spintrack track``: sequential EKF/UKF over a tape, optionally smoothed (issue 5).
+
+::
+
+    spintrack track TAPE --config CFG --filter ekf|ukf --out SOLUTION.json
+                    [--stream] [--smooth] [--truth TRUTH.json] [--free a,b,c]
+                    [--axis-noise ARCSEC_PER_SQRT_H] [--labels-from-truth]
+                    [--engine scan|per-pulse]
+
+``TAPE`` may be ``-``: rows are read from standard input as they arrive
+(:func:`spintrack.filters.io.tape.iter_tape`); a line that does not parse is reported on
+standard error (file, line, reason) and skipped, tracking continues. With
+``--stream`` each state update is printed as one JSON line on standard
+output (time, tape line, source, slit, innovation, NIS, the current state
+and its 1-sigma). The final estimate is referred back to the tape epoch
+(``s0_deg`` in [0, 360)) and written as ``spintrack-solution/1`` with the
+``consistency`` block (:mod:`spintrack.filters.estimation.consistency`); ``--truth`` adds NEES
+against a simulation truth (and, with ``--labels-from-truth``, initialises
+from its labels instead of identification). Default free set: the
+configuration's ``[solve] free`` plus ``sddot_deg_s2``. A tape file (without
+``--stream``) runs through the batched whole-tape engine by default (``--engine scan``,
+:mod:`spintrack.filters.scanner.scan_engine`: the batch solution of the same pulses, the per-pulse filter's
+association decisions on > 99.5 % of the pulses); ``--engine per-pulse`` runs one pulse at a
+time, as ``--stream`` and ``-`` always do. The solution records the engine. Importing this
+module does not import jax.
+"""
+from __future__ import annotations
+
+import sys
+
+from spintrack.filters.cli.common import EXIT_OK, UsageError
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "track", help="sequential EKF/UKF attitude tracking of a pass, transit by transit",
+        description="Track the attitude pulse by pulse (EKF or UKF), optionally smooth (RTS), write "
+                    "spintrack-solution/1 with consistency statistics.")
+    p.add_argument("tape", help="transit tape (spintrack-tape/1); '-' reads standard input as rows arrive")
+    p.add_argument("--config", required=True, help="configuration (TOML)")
+    p.add_argument("--filter", default="ekf", choices=("ekf", "ukf"), help="filter (default ekf)")
+    p.add_argument("--out", required=True, help="output solution (JSON)")
+    p.add_argument("--stream", action="store_true", help="one JSON line per state update on standard output")
+    p.add_argument("--smooth", action="store_true", help="RTS fixed-interval smoother over the pass")
+    p.add_argument("--truth", help="simulation truth (spintrack-truth/1): NEES in the consistency block")
+    p.add_argument("--labels-from-truth", action="store_true",
+                   help="initialise from the truth's labels instead of identification (needs --truth)")
+    p.add_argument("--free", help="comma-separated free parameters (default [solve] free + sddot_deg_s2)")
+    p.add_argument("--axis-noise", type=float, default=None,
+                   help="spin-axis random walk, arcsec per sqrt(hour) (default 32.4: 14 arcmin in 28 days)")
+    p.add_argument("--inflate", type=float, default=100.0,
+                   help="initial covariance = batch covariance of the first data set times this (default 100)")
+    p.add_argument("--aem", help="also write a CCSDS AEM (KVN, SPIN) of the final estimate over the pass")
+    p.add_argument("--aem-step", type=float, default=1.0, help="AEM sample step in seconds (default 1)")
+    p.add_argument("--engine", choices=("scan", "per-pulse"), default=None,
+                   help="'scan' (default for a tape file): the batched whole-tape engine (association and filter "
+                        "batched per data set; the batch solution of the same pulses, the per-pulse engine's "
+                        "decisions on > 99.5 %% of the pulses), or 'per-pulse' (one pulse at a time; the default, "
+                        "and the only engine, with --stream or '-')")
+    p.set_defaults(func=cmd_track)
+
+
+def _rows_from_stdin(name="<stdin>"):
+    """(TapeStream, generator of rows) skipping unparsable lines with a message on stderr."""
+    from spintrack.models.errors import InputError
+    from spintrack.filters.io.tape import iter_tape
+
+    ts = iter_tape(sys.stdin, name)
+
+    def rows():
+        while True:
+            try:
+                for row in ts:
+                    yield row
+                return
+            except InputError as exc:
+                print(f"spintrack: warning: rejected {exc} (tracking continues)", file=sys.stderr, flush=True)
+
+    return ts, rows()
+
+
+def cmd_track(args) -> int:
+    import json
+    import math
+
+    import numpy as np
+
+    from spintrack.filters.scanner import sequential as sq
+    from spintrack.filters.io.config import load_config
+    from spintrack.filters.estimation.consistency import consistency_block
+    from spintrack.models.errors import InputError
+    from spintrack.filters.io.solution import minimal_document, write_solution
+
+    config = load_config(args.config)
+    if config.sensor.type == "sun-earth":  # Explorer XI sun/earth rows (issue 7)
+        from spintrack.filters.cli.track_sun_earth import run as run_sun_earth
+        return run_sun_earth(args, config, None)
+    free = ([f.strip() for f in args.free.split(",") if f.strip()] if args.free
+            else list(dict.fromkeys(list(config.solve.free) + ["sddot_deg_s2"])))
+    try:
+        layout = sq.Layout(free)
+    except (KeyError, ValueError) as exc:
+        raise UsageError(f"--free: {exc}") from None
+    if args.labels_from_truth and not args.truth:
+        raise UsageError("--labels-from-truth needs --truth")
+    noise = sq.ProcessNoise() if args.axis_noise is None else sq.ProcessNoise(axis_arcsec_per_sqrt_h=args.axis_noise)
+    settings = sq.FilterSettings(kind=args.filter, sigma_us=config.sensor.transit_sigma_us, process=noise)
+
+    truth = None
+    if args.truth:
+        from spintrack.models.errors import read_json
+
+        truth = read_json(args.truth)
+        if truth.get("format") != "spintrack-truth/1":
+            raise InputError(args.truth, None, "not a spintrack-truth/1 document")
+
+    if args.tape == "-":
+        ts, rows = _rows_from_stdin()
+        epoch = ts.epoch
+    else:
+        from spintrack.filters.io.tape import read_tape
+
+        tape = read_tape(args.tape)
+        epoch = tape.epoch
+        rows = None
+
+    rotation = None
+    if config.frame == "mean-of-date":
+        from spintrack.models.ephemeris import mean_of_date_rotation
+        from spintrack.models.timescales import time_from_utc
+
+        rotation = mean_of_date_rotation(time_from_utc(epoch))
+    labels = None
+    if args.labels_from_truth:
+        trows = truth.get("rows", [])
+        src = [r.get("source") for r in trows]
+        sl = np.array([r.get("slit") or 0 for r in trows], dtype=np.int64)
+        labels = lambda idx: ([src[i] for i in idx], sl[idx])  # noqa: E731
+    init = sq.batch_initializer(config, layout.free, labels=labels, rotation=rotation, frame=config.frame)
+
+    out = sys.stdout
+
+    def on_update(up, f):
+        if not args.stream:
+            return
+        st = f.state
+        line = {"t": up.t, "row": up.row, "set": up.set_id, "source": up.source, "slit": up.slit,
+                "innovation_us": up.innovation_s * 1e6, "nis": up.nis,
+                "state": {k: float(v) for k, v in zip(layout.free, st.x)},
+                "sigma": {k: float(math.sqrt(max(st.P[i, i], 0.0))) for i, k in enumerate(layout.free)}}
+        out.write(json.dumps(line) + "\n")
+        out.flush()
+
+    def on_event(e):
+        print(f"spintrack: track: {e['event']} at t={e['t']:.3f} s {e.get('how', e.get('reason', ''))}",
+              file=sys.stderr, flush=True)
+
+    engine = args.engine
+    if engine is None:
+        engine = "per-pulse" if (args.stream or rows is not None) else "scan"
+    if engine == "scan" and (args.stream or rows is not None):
+        raise UsageError("--engine scan needs a tape file without --stream (it processes whole data sets)")
+    try:
+        if engine == "scan":
+            from spintrack.filters.scanner.scan_engine import track_tape_scan
+
+            res = track_tape_scan(tape, config, layout.free, settings, initializer=init, inflate=args.inflate,
+                                  smooth=args.smooth, rotation=rotation, on_event=on_event)
+        else:
+            tr = sq.Tracker(epoch, config, layout.free, settings, initializer=init, inflate=args.inflate,
+                            rotation=rotation, on_update=on_update, on_event=on_event)
+            if rows is None:
+                for i, (sid, t, kind, w) in enumerate(zip(tape.set_id.tolist(), tape.t.tolist(),
+                                                          tape.kind.tolist(), tape.width.tolist())):
+                    tr.push(sid, t, kind, w, i)
+            else:
+                i = 0
+                for row in rows:
+                    tr.push(row.set_id, row.t, row.kind, row.width, i)
+                    i += 1
+            tr.finish()
+            res = sq.result_of(tr, smooth=args.smooth)
+    except RuntimeError as exc:
+        raise InputError(args.tape if args.tape != "-" else "<stdin>", None, str(exc)) from None
+
+    errors = covs = None
+    if truth is not None:
+        tp = {k: float(v) for k, v in truth["parameters"].items()}
+        errors, covs = sq.truth_state_errors(res, tp)
+    cons = consistency_block(res.updates, errors, covs)
+    use_smooth = args.smooth and res.smoothed_parameters is not None
+    params = res.smoothed_parameters if use_smooth else res.parameters
+    sigma = res.sigma(smoothed=use_smooth)
+    identified = {}
+    for u in res.updates:
+        identified[(u.source, u.slit)] = identified.get((u.source, u.slit), 0) + 1
+    y = np.array([u.innovation_s for u in res.updates]) * 1e6
+    doc = minimal_document(epoch, params, frame=config.frame, method=args.filter + ("+rts" if use_smooth else ""),
+                           sigma=sigma, free=layout.free, rms_residual_us=float(np.sqrt(np.mean(y ** 2))) if y.size else 0.0,
+                           n_used=len(res.updates), n_pulses=res.n_pulses,
+                           identified=[{"source": s, "slit": sl, "n": n} for (s, sl), n in
+                                       sorted(identified.items(), key=lambda kv: (-kv[1], kv[0]))],
+                           consistency=cons)
+    doc["filter_parameters"] = {k: float(res.parameters[k]) for k in sq.batch.model_parameters()}
+    doc["filter_sigma"] = res.sigma()
+    doc["covariance"] = {"labels": list(layout.free),
+                         "matrix": (res.smoothed_covariance if use_smooth else res.covariance).tolist()}
+    if use_smooth:
+        doc["smoothed"] = True
+    doc["events"] = [{k: (float(v) if isinstance(v, (np.floating,)) else v) for k, v in e.items()} for e in res.events]
+    doc["divergences"] = sum(1 for e in res.events if e["event"] == "divergence")
+    doc["n_noise"] = res.n_noise
+    doc["gentime_refreshes"] = res.n_refresh
+    doc["engine"] = engine
+    doc["process_noise"] = {"axis_arcsec_per_sqrt_h": noise.axis_arcsec_per_sqrt_h,
+                            "slit_arcsec_per_sqrt_h": noise.slit_arcsec_per_sqrt_h}
+    warnings = list(doc.get("warnings") or [])
+    if doc["divergences"] >= 3 and len(res.updates) < 0.25 * max(res.n_pulses, 1):
+        fixed_slits = [k for k in ("gamma_deg", "sigma_deg", "epsilon_deg") if k not in res.layout.free]
+        hint = (f"; the slit angles {', '.join(fixed_slits)} are fixed at the configuration's nominal values: "
+                f"try --free with sigma_deg,epsilon_deg") if fixed_slits else ""
+        warnings.append(f"the model does not fit these pulses: {doc['divergences']} divergences, "
+                        f"{len(res.updates)} of {res.n_pulses} pulses used (the windowed NIS rose above its bound "
+                        f"after every re-acquisition){hint}")
+    if warnings:
+        doc["warnings"] = warnings
+    write_solution(args.out, doc)
+    if args.aem:
+        from spintrack.filters.io import ccsds as export
+
+        if not args.aem_step > 0:
+            raise UsageError("--aem-step must be > 0")
+        span = max((float(u.t) for u in res.updates), default=0.0)
+        export.write_aem(args.aem, doc, export.sample_times(0.0, span, args.aem_step))
+    print(f"spintrack: track: {len(res.updates)} updates of {res.n_pulses} pulses, NIS mean "
+          f"{cons['nis_mean']:.3f} (95 % {cons['nis_bounds95'][0]:.3f}-{cons['nis_bounds95'][1]:.3f}"
+          + (f"; gated {cons['nis_gated_bounds95'][0]:.3f}-{cons['nis_gated_bounds95'][1]:.3f}"
+             if cons.get("nis_gated_bounds95") and None not in cons["nis_gated_bounds95"] else "") + "), "
+          f"{doc['divergences']} divergence(s)", file=sys.stderr)
+    for w in warnings:
+        print(f"spintrack: warning: {w}", file=sys.stderr)
+    return EXIT_OK

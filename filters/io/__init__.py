@@ -1,0 +1,1 @@
+"""Reading and writing: tapes, configurations, scenarios, labels, solutions, CCSDS messages."""

@@ -1,0 +1,1 @@
+"""Figures and Markdown summaries of solutions; what a simulated tape shows."""

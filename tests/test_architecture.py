@@ -1,0 +1,179 @@
+"""The shape of the code (issue 13): one import name, models/ below filters/, stages in order, no circles.
+
+References: the repository's own folders and pyproject.toml, read independently of the import
+machinery (the source is parsed, not imported), and a fresh interpreter started outside the checkout.
+"""
+from __future__ import annotations
+
+import ast
+import subprocess
+import sys
+import tomllib
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+FOLDERS = {"spintrack": ROOT / "spintrack", "spintrack.filters": ROOT / "filters", "spintrack.models": ROOT / "models"}
+
+# filters/ stages, lowest first: a module may import its own stage and the ones below, never one above
+STAGES = {"io": 1, "estimation": 2, "identify": 3, "scanner": 4, "explorer": 4, "navigation": 5, "report": 6, "cli": 7}
+
+
+def _modules() -> dict[str, Path]:
+    out = {}
+    for prefix, folder in FOLDERS.items():
+        for path in folder.rglob("*.py"):
+            rel = path.relative_to(folder).with_suffix("")
+            parts = [p for p in rel.parts if p != "__init__"]
+            out[".".join([prefix, *parts])] = path
+    return out
+
+
+MODULES = _modules()
+
+
+def _imports(path: Path) -> list[tuple[int, str, bool]]:
+    """(line, imported module, at module level) of every import in a file, relative ones resolved."""
+    tree = ast.parse(path.read_text(), filename=str(path))
+    top = set(map(id, tree.body))
+    name = next(k for k, v in MODULES.items() if v == path)
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    out = []
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            out += [(node.lineno, a.name, id(node) in top) for a in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                base = ".".join(package.split(".")[: len(package.split(".")) - node.level + 1] + ([base] if base else []))
+            for a in node.names:                      # "from pkg import module" imports the module
+                full = f"{base}.{a.name}"
+                out.append((node.lineno, full if full in MODULES else base, id(node) in top))
+    return out
+
+
+def _resolve(module: str) -> str | None:
+    while module and module not in MODULES:
+        module = module.rpartition(".")[0]
+    return module or None
+
+
+def _stage(module: str) -> int | None:
+    parts = module.split(".")
+    if parts[:2] == ["spintrack", "models"]:
+        return 0
+    if parts[:2] == ["spintrack", "filters"] and len(parts) > 2:
+        return STAGES.get(parts[2])
+    return None
+
+
+def test_pyproject_lists_every_package_folder():
+    conf = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    assert conf["package-dir"] == {k: v.name for k, v in FOLDERS.items()}
+    folders = {name for name, path in MODULES.items() if path.name == "__init__.py"}
+    assert set(conf["packages"]) == folders
+
+
+def test_no_top_level_filters_or_models_and_models_never_imports_filters():
+    bad = []
+    for name, path in MODULES.items():
+        for line, mod, _ in _imports(path):
+            root = mod.split(".")[0]
+            if root in ("filters", "models"):
+                bad.append(f"{path.relative_to(ROOT)}:{line}: imports {mod} (use spintrack.{mod})")
+            if name.startswith("spintrack.models") and mod.startswith("spintrack.filters"):
+                bad.append(f"{path.relative_to(ROOT)}:{line}: models/ imports {mod}")
+            if name.startswith("spintrack.models") and mod == "spintrack":
+                bad.append(f"{path.relative_to(ROOT)}:{line}: models/ imports the facade")
+    for path in (ROOT / "tests").rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            mods = ([a.name for a in node.names] if isinstance(node, ast.Import) else
+                    [node.module] if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module else [])
+            bad += [f"{path.relative_to(ROOT)}:{node.lineno}: imports {m}" for m in mods
+                    if m.split(".")[0] in ("filters", "models")]
+    assert not bad, "\n".join(bad)
+
+
+def test_stages_import_only_their_own_and_lower_ones():
+    bad = []
+    for name, path in MODULES.items():
+        mine = _stage(name)
+        if mine is None:
+            continue
+        for line, mod, _ in _imports(path):
+            target = _resolve(mod)
+            theirs = _stage(target) if target else None
+            if theirs is not None and theirs > mine:
+                bad.append(f"{path.relative_to(ROOT)}:{line}: stage {name.split('.')[2]} imports {target}")
+    assert not bad, "\n".join(bad)
+
+
+def _cycle(graph: dict[str, set[str]]) -> list[str] | None:
+    state, stack = {}, []
+
+    def visit(node):
+        state[node] = 1
+        stack.append(node)
+        for nxt in sorted(graph.get(node, ())):
+            if state.get(nxt) == 1:
+                return stack[stack.index(nxt):] + [nxt]
+            if nxt not in state:
+                found = visit(nxt)
+                if found:
+                    return found
+        state[node] = 2
+        stack.pop()
+        return None
+
+    for node in sorted(graph):
+        if node not in state:
+            found = visit(node)
+            if found:
+                return found
+    return None
+
+
+def test_cycle_finder_finds_a_planted_circle():
+    assert _cycle({"a": {"b"}, "b": {"c"}, "c": {"a"}}) == ["a", "b", "c", "a"]
+    assert _cycle({"a": {"b"}, "b": {"c"}, "c": set()}) is None
+
+
+@pytest.mark.parametrize("module_level_only", [True, False])
+def test_no_import_circles(module_level_only):
+    """No circle among the project's modules: at module level (an import-time circle), nor counting the
+    imports inside functions (modules that depend on each other). A package's ``__init__`` that re-exports
+    from its own submodules is not a circle with them."""
+    graph = {}
+    for name, path in MODULES.items():
+        edges = set()
+        for _, mod, top in _imports(path):
+            target = _resolve(mod)
+            if target and target != name and (top or not module_level_only):
+                if path.name != "__init__.py" and name.startswith(target + ".") and MODULES[target].name == "__init__.py":
+                    continue            # importing a module imports its package first: not a dependency on it
+                edges.add(target)
+        graph[name] = edges
+    assert _cycle(graph) is None, " -> ".join(_cycle(graph))
+
+
+def test_installed_names_outside_the_checkout(tmp_path):
+    code = ("import importlib.util, spintrack, spintrack.filters, spintrack.models\n"
+            "print(importlib.util.find_spec('filters'), importlib.util.find_spec('models'))\n"
+            "import sys; print('jax' in sys.modules)")
+    r = subprocess.run([sys.executable, "-c", code], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.split() == ["None", "None", "False"], r.stdout
+
+
+def test_architecture_page_names_only_what_exists():
+    """docs/architecture.md: every folder and file it names exists, and it names every stage folder."""
+    import re
+
+    text = (ROOT / "docs" / "architecture.md").read_text()
+    named = set(re.findall(r"`((?:filters|models|spintrack|data|tests|docs)/[\w/.-]*)`", text))
+    missing = sorted(p for p in named if not (ROOT / p).exists())
+    assert not missing, missing
+    stages = {p.name for p in (ROOT / "filters").iterdir() if (p / "__init__.py").exists()}
+    assert stages == set(STAGES), stages ^ set(STAGES)
+    assert all(f"`{s}/`" in text for s in stages), [s for s in stages if f"`{s}/`" not in text]
