@@ -22,6 +22,7 @@ from spintrack.models.jaxconfig import jnp
 from spintrack.models.orbit import measurements as M
 from spintrack.models.orbit import probe as P
 from spintrack.models.orbit import simulate_probe as SP
+from spintrack.filters.navigation import probe_experiment as PX
 from spintrack.models.orbit.forces import GM_EARTH_KM3_S2
 from spintrack.models.orbit.integrate import interpolate_state, propagate_orbit
 from spintrack.models.seed_tables import load_table, table_path
@@ -107,7 +108,7 @@ def test_table_transcription_is_printed_in_the_cited_lines(name):
 
 def test_probe_partials_match_finite_differences(sim):
     """dt_c/d(X1(t0), a, e) of eq. (16) vs central differences through both propagations."""
-    obs = SP.probe_observations(sim, attitude="true", mask=np.arange(len(sim)) % 9 == 0)
+    obs = PX.probe_observations(sim, attitude="true", mask=np.arange(len(sim)) % 9 == 0)
     traj = sim.truth_trajectory
     n_steps = traj.t_s.shape[0] - 1
     ra, dec = np.radians(sim.ejection_ra_deg), np.radians(sim.ejection_dec_deg)
@@ -135,8 +136,8 @@ def test_probe_partials_match_finite_differences(sim):
 def test_noise_free_sightings_recover_the_truth(sim):
     """6 h of noise-free transits, from 30 km / 2 m/s off and the design ejection (A0 0, E0 -45: 9.5 deg off):
     state and ejection direction back to the Newton level, each parameter < 1e-5 of its 40 us sigma."""
-    obs = SP.probe_observations(sim, attitude="true", sigma_us=40.0)
-    sol = SP.solve_probe(sim, obs, sim.truth_state + PERTURB, _design_start(sim))
+    obs = PX.probe_observations(sim, attitude="true", sigma_us=40.0)
+    sol = PX.solve_probe(sim, obs, sim.truth_state + PERTURB, _design_start(sim))
     assert sol.converged, sol.reason
     truth = np.concatenate([sim.truth_state, [sim.ejection_ra_deg, sim.ejection_dec_deg]])
     rel = np.abs(sol.values - truth) / sol.sigma
@@ -150,10 +151,10 @@ def test_40us_noise_error_within_reported_covariance(sim):
     with 40 us; the largest sigma is cross-track (the report: "the major error is in the direction
     perpendicular to the orbital plane")."""
     rng = np.random.default_rng(2024)
-    obs = SP.probe_observations(sim, sigma_us=40.0, noise_s=rng.normal(0.0, 40e-6, len(sim)))
-    sol = SP.solve_probe(sim, obs, sim.truth_state + PERTURB, _design_start(sim))
+    obs = PX.probe_observations(sim, sigma_us=40.0, noise_s=rng.normal(0.0, 40e-6, len(sim)))
+    sol = PX.solve_probe(sim, obs, sim.truth_state + PERTURB, _design_start(sim))
     assert sol.converged, sol.reason
-    e = SP.probe_errors(sol, sim)
+    e = PX.probe_errors(sol, sim)
     p3 = stats.chi2.cdf(9.0, 1)                       # the probability of 3 sigma in one dimension
     assert e["q_pos"] < stats.chi2.ppf(p3, 3), f"q {e['q_pos']:.2f}; dr {e['dr_km']} km, sigma {e['sigma_r_km']}"
     truth = np.concatenate([sim.truth_state, [sim.ejection_ra_deg, sim.ejection_dec_deg]])

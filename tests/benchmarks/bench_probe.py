@@ -45,6 +45,7 @@ def _report_row(table, T):
 
 def _solve_lengths(sim, table, lengths, noise_lists, start_deg):
     from spintrack.models.orbit import simulate_probe as SP
+    from spintrack.filters.navigation import probe_experiment as PX
 
     out = []
     for T in lengths:
@@ -52,9 +53,9 @@ def _solve_lengths(sim, table, lengths, noise_lists, start_deg):
         res = []
         t0 = time.perf_counter()
         for noise in noise_lists:
-            obs = SP.probe_observations(sim, sigma_us=40.0, noise_s=noise, mask=mask)
-            sol = SP.solve_probe(sim, obs, sim.truth_state + PERTURB, start_deg, arc_extension=T > 20.0)
-            e = SP.probe_errors(sol, sim)
+            obs = PX.probe_observations(sim, sigma_us=40.0, noise_s=noise, mask=mask)
+            sol = PX.solve_probe(sim, obs, sim.truth_state + PERTURB, start_deg, arc_extension=T > 20.0)
+            e = PX.probe_errors(sol, sim)
             res.append((sol, e))
         elapsed = (time.perf_counter() - t0) / len(noise_lists)
         # converged: the solver's flag and a full-rank normal matrix (below ~1.5 h the 8 unknowns are not
@@ -89,6 +90,7 @@ def _solve_lengths(sim, table, lengths, noise_lists, start_deg):
 
 def bench_probe():
     from spintrack.models.orbit import simulate_probe as SP
+    from spintrack.filters.navigation import probe_experiment as PX
 
     rows = []
     sims = {}
