@@ -29,7 +29,7 @@ _PUBLIC = {
     "list_scenarios": "spintrack.filters.io.scenarios",
     "read_solution": "spintrack.filters.io.solution",
     "simulate": "spintrack.models.simulator",
-    "identify_tape": "spintrack.filters.identify.scat",
+    "identify_tape": "spintrack.filters.identify.pipeline",
     "InputError": "spintrack.models.errors",
 }
 

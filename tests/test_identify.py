@@ -10,7 +10,12 @@ import pytest
 from spintrack.filters.cli.command import main
 from spintrack.filters.io.simulation import simulation_to_tape
 from spintrack.filters.io.config import load_config
-from spintrack.filters.identify.scat import (Geometry, Peak, _component_posteriors, detect_peaks, estimate_period, find_triplets, identify_tape, likelihood_labels, refine_period)
+from spintrack.filters.identify.folding import Peak, detect_peaks
+from spintrack.filters.identify.geometry import Geometry
+from spintrack.filters.identify.likelihood import _component_posteriors, likelihood_labels
+from spintrack.filters.identify.period import estimate_period, refine_period
+from spintrack.filters.identify.pipeline import identify_tape
+from spintrack.filters.identify.triplets import find_triplets
 from spintrack.filters.io.scenarios import load_scenario
 from spintrack.filters.io.tape import write_tape
 from spintrack.models.frames import ra_dec_to_axis

@@ -10,7 +10,7 @@ covariance with seeded 5 us noise.
 To stay fast the spacecraft here rides the geostationary point (an
 Earth-fixed point at -47 deg; skyfield, no propagation: its positions are
 "known" whatever they are) and the transits come from the closed-form
-crossing geometry (:func:`spintrack.filters.identify.scat.slit_phase_deg`) refined by the
+crossing geometry (:func:`spintrack.models.sensors.slit_scanner.slit_phase_deg`) refined by the
 egress kernel with the displaced Moon.
 """
 import numpy as np
@@ -18,7 +18,6 @@ import pytest
 from scipy import integrate, stats
 
 from spintrack.filters.navigation import moon_position as MP
-from spintrack.filters.identify.scat import slit_phase_deg
 from spintrack.filters.navigation.differential_correction import NavObservations
 from spintrack.models.ephemeris import apparent_body
 from spintrack.models.frames import H_matrix
@@ -28,7 +27,7 @@ from spintrack.models.orbit.forces import GM_SUN_KM3_S2, ChebyshevTable
 from spintrack.models.orbit.geostationary import geostationary_state
 from spintrack.models.orbit.integrate import Trajectory
 from spintrack.models.orbit.simulate_nav import ARC_1968, TABLE_4_III_FIRST, day_attitude, tdb_seconds_after
-from spintrack.models.sensors.slit_scanner import SlitScanner
+from spintrack.models.sensors.slit_scanner import SlitScanner, slit_phase_deg
 from spintrack.models.timescales import time_from_utc, timescale
 
 EPOCH_UTC = "1968-09-25T00:00:00Z"

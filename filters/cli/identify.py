@@ -3,7 +3,7 @@
 Writes one CSV row per tape row, columns ``source`` and ``slit`` (empty for
 noise, sun pulses and earth edges), atomically; a summary (period, stars
 found, pulses labelled, per-set status) goes to standard error. Importing
-this module does not import jax (the work happens in :mod:`spintrack.filters.identify.scat`).
+this module does not import jax (the work happens in :mod:`spintrack.filters.identify.pipeline`).
 """
 from __future__ import annotations
 
@@ -51,7 +51,7 @@ def summary_text(ident, n_rows: int) -> str:
 def cmd_identify(args) -> int:
     from spintrack.models.atomic import atomic_write
     from spintrack.filters.io.config import load_config
-    from spintrack.filters.identify.scat import identify_tape
+    from spintrack.filters.identify.pipeline import identify_tape
     from spintrack.filters.io.tape import read_tape
 
     tape = read_tape(args.tape)

@@ -26,7 +26,7 @@ gets ``nav-config.toml``, the configuration of the simulated instrument
 - with ``--truth`` (one per tape, same order): the labels (which pulses are
   Moon egresses, which slit) and the attitude of each data set are taken
   from the truth files;
-- without it: the tape is identified (:func:`spintrack.filters.identify.scat.identify_tape`,
+- without it: the tape is identified (:func:`spintrack.filters.identify.pipeline.identify_tape`,
   which labels the Moon's trailing-edge egress), then each identified data
   set's attitude is solved by batch least squares on its star transits
   (:func:`spintrack.filters.estimation.batch.solve`, free parameters from the configuration's
@@ -321,7 +321,7 @@ def _moon_rows_from_tape(path, tape, config):
     from spintrack.filters.estimation import batch
     from spintrack.filters.identify.starting_values import starting_values
     from spintrack.models.errors import InputError
-    from spintrack.filters.identify.scat import identify_tape
+    from spintrack.filters.identify.pipeline import identify_tape
     from spintrack.models.attitude import FixedAxis
     from spintrack.models.orbit.measurements import ATTITUDE_KEYS
 

@@ -10,7 +10,7 @@ Labels (which source and slit made each pulse) come from, in order:
 ``--labels`` (CSV with columns ``source`` and ``slit``, one row per tape
 row, other columns ignored, ``#`` lines skipped), ``--truth`` (a
 ``spintrack-truth/1`` file's ``rows``), else identification
-(:func:`spintrack.filters.identify.scat.identify_tape`). Starting values: the
+(:func:`spintrack.filters.identify.pipeline.identify_tape`). Starting values: the
 identification's attitude where there is one, else the configuration's
 a-priori axis with the azimuth origin and rate from a periodogram of the
 labelled transits; fixed parameters keep their configured values.
@@ -88,9 +88,9 @@ def cmd_solve(args) -> int:
         sources, slits = read_truth_labels(args.truth, len(tape))
     else:
         try:
-            from spintrack.filters.identify.scat import identify_tape
+            from spintrack.filters.identify.pipeline import identify_tape
         except ImportError:
-            raise UsageError("identification (filters/identify/scat.py) is not available: give --labels IDS.csv or "
+            raise UsageError("identification (filters/identify/pipeline.py) is not available: give --labels IDS.csv or "
                              "--truth TRUTH.json") from None
         ident = identify_tape(tape, config)
         if not ident.identified:

@@ -99,7 +99,7 @@ def labels_for(tape, config, labels_path=None, truth_path=None):
     if truth_path:
         s, sl = read_truth_labels(truth_path, len(tape))
         return s, sl, "simulation truth"
-    from spintrack.filters.identify.scat import identify_tape
+    from spintrack.filters.identify.pipeline import identify_tape
 
     ident = identify_tape(tape, config)
     if not ident.identified:

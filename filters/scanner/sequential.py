@@ -1034,7 +1034,7 @@ def _reorder(sol, layout: Layout) -> tuple[dict, np.ndarray]:
 def batch_initializer(config, free, labels: Callable | None = None, rotation=None, frame="ICRF",
                       reject_k: float | None = 2.0):
     """``init(tape_rows, rows) -> (params, covariance, info)`` or None: identification
-    (:func:`spintrack.filters.identify.scat.identify_tape`, or ``labels(rows) -> (sources, slits)``
+    (:func:`spintrack.filters.identify.pipeline.identify_tape`, or ``labels(rows) -> (sources, slits)``
     for given labels) plus a batch solve (:func:`spintrack.filters.estimation.batch.solve`) of the rows."""
     layout = Layout(free)
 
@@ -1045,7 +1045,7 @@ def batch_initializer(config, free, labels: Callable | None = None, rotation=Non
         if labels is not None:
             sources, slits = labels(rows)
         else:
-            from spintrack.filters.identify.scat import identify_tape
+            from spintrack.filters.identify.pipeline import identify_tape
 
             ident = identify_tape(sub_tape, config)
             if not ident.identified:

@@ -80,7 +80,7 @@ def score_set(ident, sim, rows, n_scans):
 def run_case(name, n_sets_total, apriori=True, noise_rate=None, seed0=1000):
     from spintrack.filters.io.simulation import simulation_to_tape
     from spintrack.filters.io.config import load_config
-    from spintrack.filters.identify.scat import identify_tape
+    from spintrack.filters.identify.pipeline import identify_tape
     from spintrack.filters.io.scenarios import load_scenario
     from spintrack.models.paths import data_dir
     from spintrack.models.simulator import simulate
@@ -122,7 +122,7 @@ def time_one_set(noise_rate=280.0, seed=4242):
     """Seconds to identify one 25-scan set of ~4,000 pulses, whole sky, after warm-up."""
     from spintrack.filters.io.simulation import simulation_to_tape
     from spintrack.filters.io.config import load_config
-    from spintrack.filters.identify.scat import identify_tape
+    from spintrack.filters.identify.pipeline import identify_tape
     from spintrack.filters.io.scenarios import load_scenario
     from spintrack.models.paths import data_dir
     from spintrack.models.simulator import simulate
