@@ -1,6 +1,6 @@
 """The batched whole-tape engine (spintrack.filters.scanner.scan_engine) against the per-pulse filter (issue 5, speed).
 
-References: the per-pulse EKF/UKF of spintrack.filters.scanner.sequential on the same seeded ats3-day269 pass (the
+References: the per-pulse EKF/UKF (spintrack.filters.scanner.filter, .tracker) on the same seeded ats3-day269 pass (the
 engine must take the same association decisions on > 99.5 % of the pulses, the issue's requirement, and
 land within a small fraction of a sigma of its estimates), the batch solver on the same associated pulses,
 the truth labels of the simulation (noise pulses among the updates against the Poisson bound of noise
@@ -14,8 +14,14 @@ import pytest
 from scipy.stats import poisson
 
 from spintrack.filters.estimation import batch
-from spintrack.filters.scanner import scan_engine as sf
-from spintrack.filters.scanner import sequential as sq
+from spintrack.filters.estimation.kalman import wrap180
+from spintrack.filters.scanner import scan_engine
+from spintrack.filters.scanner.kalman_kernel import cholesky_lower, inv_spd
+from spintrack.filters.scanner.measurement import residual_gradient, transit_residual
+from spintrack.filters.scanner.scan_engine import _first_at_least, track_tape_scan
+from spintrack.filters.scanner.sky import Sky, set_directions
+from spintrack.filters.scanner.state import FilterSettings, ProcessNoise
+from spintrack.filters.scanner.tracker import batch_initializer, track_tape
 from spintrack.filters.io.simulation import simulation_to_tape
 from spintrack.filters.io.config import load_config
 from spintrack.filters.io.scenarios import load_scenario
@@ -32,12 +38,12 @@ def _sim(seed, **changes):
     sim = simulate(scenario, seed)
     cfg = load_config(CONFIG)
     src, sl = list(sim.source), np.asarray(sim.slit)
-    init = sq.batch_initializer(cfg, FREE, labels=lambda rows: ([src[i] for i in rows], sl[rows]))
+    init = batch_initializer(cfg, FREE, labels=lambda rows: ([src[i] for i in rows], sl[rows]))
     return sim, simulation_to_tape(scenario, sim), cfg, init
 
 
 def _d(k, a, b):
-    return float(sq.wrap180(a - b)) if k == "s0_deg" else a - b
+    return float(wrap180(a - b)) if k == "s0_deg" else a - b
 
 
 @pytest.fixture(scope="module")
@@ -47,9 +53,9 @@ def runs():
     sim, tape, cfg, init = _sim(2691)
     out = {}
     for kind in ("ekf", "ukf"):
-        st = sq.FilterSettings(kind=kind, process=sq.ProcessNoise.none())
-        out[kind] = (sq.track_tape(tape, cfg, FREE, st, initializer=init, inflate=1e4),
-                     sf.track_tape_scan(tape, cfg, FREE, st, initializer=init, inflate=1e4, smooth=True))
+        st = FilterSettings(kind=kind, process=ProcessNoise.none())
+        out[kind] = (track_tape(tape, cfg, FREE, st, initializer=init, inflate=1e4),
+                     track_tape_scan(tape, cfg, FREE, st, initializer=init, inflate=1e4, smooth=True))
     return sim, tape, cfg, out
 
 
@@ -109,8 +115,8 @@ def test_noise_pulses_do_not_update_beyond_the_gate_rate():
     posterior test drops the others), so there are at most twice as many gates as updates. Bound: the
     0.999 Poisson quantile of ``2 x 50/s x sum 2 sqrt(limit S)``."""
     sim, tape, cfg, init = _sim(4242, noise_rate_hz=28.5 + 50.0)
-    st = sq.FilterSettings(kind="ekf", process=sq.ProcessNoise.none())
-    for res in (sf.track_tape_scan(tape, cfg, FREE, st, initializer=init, inflate=100.0),):
+    st = FilterSettings(kind="ekf", process=ProcessNoise.none())
+    for res in (track_tape_scan(tape, cfg, FREE, st, initializer=init, inflate=100.0),):
         noise = sum(1 for u in res.updates if sim.source[u.row] is None)
         width = sum(2.0 * np.sqrt(min(u.nis_limit, res.filter.gate) * u.S_s2) for u in res.updates)
         mu = 2.0 * (28.5 + 50.0) * width
@@ -126,10 +132,10 @@ def test_vectorised_pieces_match_references():
     scale = np.logspace(-5, 3, 7)
     M = M * scale[None, :, None] * scale[None, None, :]
     ref = np.linalg.inv(M)
-    err = np.max(np.abs(sf.inv_spd(M) - ref) / np.sqrt(np.einsum("kii,kjj->kij", ref, ref)))
+    err = np.max(np.abs(inv_spd(M) - ref) / np.sqrt(np.einsum("kii,kjj->kij", ref, ref)))
     assert err < 1e-9, f"inv_spd: {err:.2e}"
     Lr = np.linalg.cholesky(M)
-    err = np.max(np.abs(sf.cholesky_lower(M) - Lr)) / np.max(np.abs(Lr))
+    err = np.max(np.abs(cholesky_lower(M) - Lr)) / np.max(np.abs(Lr))
     assert err < 1e-12, f"cholesky_lower: {err:.2e}"
     # the numpy closed-form crossing azimuths (the scan engine's candidates) against the jax frames: at each
     # visible crossing the slit constraint n_j . (R(s) H S) vanishes and the off-axis angle is the optical axis's
@@ -202,7 +208,7 @@ def test_no_update_outside_its_acceptance_region(runs):
 
 def test_closed_form_gradient_matches_jax():
     """The numpy residual and gradient (chain rule by hand) against jax's reverse-mode autodiff of the same
-    :func:`spintrack.filters.scanner.sequential.transit_residual`, over random parameters, times, directions and slits."""
+    :func:`spintrack.filters.scanner.measurement.transit_residual`, over random parameters, times, directions and slits."""
     from spintrack.models.jaxconfig import jax, jnp
 
     rng = np.random.default_rng(5)
@@ -213,8 +219,8 @@ def test_closed_form_gradient_matches_jax():
     d = rng.normal(size=(M, 3))
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     slit = rng.integers(0, 3, M).astype(float)
-    r, G = sf.residual_gradient(list(q.T), tau, d, slit)
-    rj, Gj = jax.vmap(jax.value_and_grad(lambda qq, t, dd, sl: sq.transit_residual(jnp, qq, t, dd, sl)))(q, tau, d, slit)
+    r, G = residual_gradient(list(q.T), tau, d, slit)
+    rj, Gj = jax.vmap(jax.value_and_grad(lambda qq, t, dd, sl: transit_residual(jnp, qq, t, dd, sl)))(q, tau, d, slit)
     err_r = float(np.max(np.abs(r - np.asarray(rj))))
     err_g = float(np.max(np.abs(G - np.asarray(Gj)) / np.max(np.abs(np.asarray(Gj)), axis=0)))
     assert err_r < 1e-12, f"residual differs by {err_r:.2e} s"
@@ -223,8 +229,8 @@ def test_closed_form_gradient_matches_jax():
     # subset of the columns: the same numbers as the per-row evaluation
     src = rng.integers(0, 40, M)
     q0 = list(q[0])
-    r1, G1 = sf.residual_gradient(q0, tau, d[src], slit)
-    r2, G2 = sf.residual_gradient(q0, tau, d[:40], slit, columns=(0, 1, 2, 3, 4, 7, 8), source=src)
+    r1, G1 = residual_gradient(q0, tau, d[src], slit)
+    r2, G2 = residual_gradient(q0, tau, d[:40], slit, columns=(0, 1, 2, 3, 4, 7, 8), source=src)
     assert np.allclose(r2, r1, rtol=1e-14, atol=0) and np.allclose(G2, G1[:, [0, 1, 2, 3, 4, 7, 8]], rtol=1e-13, atol=0)
 
 
@@ -253,11 +259,11 @@ def test_fixed_point_fallback_reproduces_per_pulse(runs, monkeypatch):
     (forced here for every set): the per-pulse engine's associations exactly, its estimates to 0.01 sigma."""
     sim, tape, cfg, out = runs
     ref = out["ekf"][0]
-    monkeypatch.setattr(sf, "ONE_PASS_SETTLED", -1.0)
+    monkeypatch.setattr(scan_engine, "ONE_PASS_SETTLED", -1.0)
     src, sl = list(sim.source), np.asarray(sim.slit)
-    init = sq.batch_initializer(cfg, FREE, labels=lambda rows: ([src[i] for i in rows], sl[rows]))
-    res = sf.track_tape_scan(tape, cfg, FREE, sq.FilterSettings(kind="ekf", process=sq.ProcessNoise.none()),
-                             initializer=init, inflate=1e4)
+    init = batch_initializer(cfg, FREE, labels=lambda rows: ([src[i] for i in rows], sl[rows]))
+    res = track_tape_scan(tape, cfg, FREE, FilterSettings(kind="ekf", process=ProcessNoise.none()),
+                          initializer=init, inflate=1e4)
     differ = len({u.row for u in ref.updates} ^ {u.row for u in res.updates})
     assert differ == 0, f"{differ} associations differ from the per-pulse engine"
     sig = ref.sigma()
@@ -268,16 +274,16 @@ def test_fixed_point_fallback_reproduces_per_pulse(runs, monkeypatch):
 @pytest.mark.parametrize("spread_s", [100.0, 7200.0])
 def test_set_directions_against_sky(spread_s):
     """The engine's sky directions (one node for a short pass, interpolated nodes for a long one; planets at
-    each set's time) against :meth:`spintrack.filters.scanner.sequential.Sky.directions` at each set's time: the module
+    each set's time) against :meth:`spintrack.filters.scanner.sky.Sky.directions` at each set's time: the module
     docstring's bounds, 0.009 arcsec (one node over 60 s either side) and 5e-4 arcsec (interpolation), and
     the same computation for the planets (1e-6 arcsec)."""
     cfg = load_config(CONFIG)
     scenario = load_scenario("ats3-day269")
-    sky = sq.Sky(scenario.epoch, cfg, FixedAxis.spin_axis(scenario.attitude))
+    sky = Sky(scenario.epoch, cfg, FixedAxis.spin_axis(scenario.attitude))
     n_star = len(sky.star_names)
     keep = np.concatenate([np.arange(0, n_star, 3), n_star + np.arange(len(sky.planets))])
     times = {s: 30.0 + spread_s * f for s, f in zip(range(1, 6), (0.0, 0.31, 0.52, 0.77, 1.0))}   # off the nodes
-    got = sf.set_directions(sky, keep, times)
+    got = set_directions(sky, keep, times)
     bound = {100.0: 0.009, 7200.0: 5e-4}[spread_s]
     for s, t in times.items():
         ref = sky.directions(s, t)[keep]
@@ -292,7 +298,7 @@ def test_first_at_least_decides_on_the_difference():
     rng = np.random.default_rng(5)
     t = np.sort(np.concatenate([rng.uniform(0.0, 30.0, 400), 0.1 * np.arange(1, 300)]))   # 0.1 steps: rounding
     after = np.concatenate([t[::7], rng.uniform(-2.0, 31.0, 50), [-np.inf]])
-    got = sf._first_at_least(t, after, 1.0)
+    got = _first_at_least(t, after, 1.0)
     ref = np.array([next((k for k in range(t.size) if t[k] - a >= 1.0), t.size) for a in after])
     assert np.array_equal(got, ref)
 
@@ -308,10 +314,10 @@ def test_a_gap_in_the_data_is_not_a_divergence():
     keep = np.flatnonzero((tape.t < t_gap) | (tape.t > t_gap + 30.0))
     sub = tape.select(keep)
     src, sl = list(sim.source), np.asarray(sim.slit)
-    init_sub = sq.batch_initializer(cfg, FREE, labels=lambda rows: ([src[keep[i]] for i in rows], sl[keep[rows]]))
-    st = sq.FilterSettings()
-    ref = sq.track_tape(sub, cfg, FREE, st, initializer=init_sub)
-    res = sf.track_tape_scan(sub, cfg, FREE, st, initializer=init_sub)
+    init_sub = batch_initializer(cfg, FREE, labels=lambda rows: ([src[keep[i]] for i in rows], sl[keep[rows]]))
+    st = FilterSettings()
+    ref = track_tape(sub, cfg, FREE, st, initializer=init_sub)
+    res = track_tape_scan(sub, cfg, FREE, st, initializer=init_sub)
     diverged = [e for e in res.events if e["event"] == "divergence"]
     assert not [e for e in ref.events if e["event"] == "divergence"]
     assert not diverged, diverged

@@ -18,7 +18,12 @@ import pytest
 from scipy.stats import chi2
 
 from spintrack.filters.estimation import batch
-from spintrack.filters.scanner import sequential as sq
+from spintrack.filters.estimation.kalman import joseph_update, wrap180
+from spintrack.filters.scanner.gentime import Gentime
+from spintrack.filters.scanner.measurement import residual_jacobian
+from spintrack.filters.scanner.state import (CHAIN, FilterSettings, ProcessNoise, process_covariance, state_from_epoch,
+                                             transition)
+from spintrack.filters.scanner.tracker import batch_initializer, track_tape
 from spintrack.filters.io.simulation import simulation_to_tape, truth_document, write_json
 from spintrack.filters.io.config import load_config
 from spintrack.filters.estimation.consistency import consistency_block, mean_bounds95, whiteness
@@ -38,11 +43,11 @@ def pass2():
     tape = simulation_to_tape(scenario, sim)
     cfg = load_config(CONFIG)
     src, sl = list(sim.source), np.asarray(sim.slit)
-    init = sq.batch_initializer(cfg, FREE, labels=lambda rows: ([src[i] for i in rows], sl[rows]))
+    init = batch_initializer(cfg, FREE, labels=lambda rows: ([src[i] for i in rows], sl[rows]))
     runs = {}
     for kind in ("ekf", "ukf"):
-        st = sq.FilterSettings(kind=kind, process=sq.ProcessNoise.none())
-        runs[kind] = sq.track_tape(tape, cfg, FREE, st, initializer=init, inflate=1e4, smooth=True)
+        st = FilterSettings(kind=kind, process=ProcessNoise.none())
+        runs[kind] = track_tape(tape, cfg, FREE, st, initializer=init, inflate=1e4, smooth=True)
     return scenario, sim, tape, cfg, runs
 
 
@@ -67,8 +72,8 @@ def test_filters_agree_with_batch_on_same_pulses(pass2):
         sol = _batch_same_pulses(res, tape, cfg, _truth(sim))
         for k in FREE:
             s = sol.sigma_apriori[k]
-            d = sq.wrap180(res.parameters[k] - sol.parameters[k]) if k == "s0_deg" else res.parameters[k] - sol.parameters[k]
-            ds = (sq.wrap180(res.smoothed_parameters[k] - sol.parameters[k]) if k == "s0_deg"
+            d = wrap180(res.parameters[k] - sol.parameters[k]) if k == "s0_deg" else res.parameters[k] - sol.parameters[k]
+            ds = (wrap180(res.smoothed_parameters[k] - sol.parameters[k]) if k == "s0_deg"
                   else res.smoothed_parameters[k] - sol.parameters[k])
             # diffuse prior (1e4 x the first set's covariance): the prior's pull is ~1e-4 of a sigma
             assert abs(d) / s < 0.2, f"{kind} {k}: filter - batch = {d / s:.3f} sigma"
@@ -82,7 +87,7 @@ def test_ekf_and_ukf_agree(pass2):
     assert [x.row for x in e.updates] == [x.row for x in u.updates]
     for k in FREE:
         d = e.parameters[k] - u.parameters[k]
-        d = sq.wrap180(d) if k == "s0_deg" else d
+        d = wrap180(d) if k == "s0_deg" else d
         assert abs(d) / e.sigma()[k] < 0.02, f"{k}: EKF - UKF = {d / e.sigma()[k]:.4f} sigma"
 
 
@@ -90,7 +95,7 @@ def test_truth_recovery_and_association(pass2):
     _, sim, tape, cfg, runs = pass2
     truth = _truth(sim)
     for kind, res in runs.items():
-        e = np.array([(sq.wrap180(res.parameters[k] - truth[k]) if k == "s0_deg" else res.parameters[k] - truth[k])
+        e = np.array([(wrap180(res.parameters[k] - truth[k]) if k == "s0_deg" else res.parameters[k] - truth[k])
                       for k in FREE])
         nees = float(e @ np.linalg.solve(res.covariance, e))
         assert nees < chi2.ppf(0.999, len(FREE)), f"{kind}: final NEES {nees:.1f} (dof {len(FREE)})"
@@ -113,18 +118,18 @@ def test_joseph_keeps_covariance_pd_over_1e5_updates(pass2):
     tab = res.filter.table
     L = res.layout
     rng = np.random.default_rng(5)
-    st = sq.state_from_epoch(L, res.parameters, res.covariance * 1e6, 0.0)
+    st = state_from_epoch(L, res.parameters, res.covariance * 1e6, 0.0)
     P, x = st.P, st.x
     R = (30e-6) ** 2
     dt = 0.005
-    F = sq.transition(L, dt)
-    Q = sq.process_covariance(L, sq.ProcessNoise(), dt)
+    F = transition(L, dt)
+    Q = process_covariance(L, ProcessNoise(), dt)
     worst = np.inf
     for i in range(100_000):
         P = F @ P @ F.T + Q
         H = -tab.J[rng.integers(tab.J.shape[0])]
         S = float(H @ P @ H) + R
-        x, P = sq.joseph_update(x, P, H, 0.0, S, R)
+        x, P = joseph_update(x, P, H, 0.0, S, R)
         if i % 5000 == 0 or i == 99_999:
             assert np.array_equal(P, P.T)
             w = np.linalg.eigvalsh(P / np.sqrt(np.outer(np.diag(P), np.diag(P))))
@@ -190,7 +195,7 @@ def test_stdin_stream_slow_writer_with_garbage(pass2, tmp_path):
     c = sol["consistency"]
     assert c["nis_bounds95"][0] - 0.05 < c["nis_mean"] < c["nis_bounds95"][1] + 0.1, c["nis_mean"]
     truth = _truth(sim)
-    z = (sq.wrap180(sol["parameters"]["s0_deg"] - truth["s0_deg"])) / sol["sigma"]["s0_deg"]
+    z = (wrap180(sol["parameters"]["s0_deg"] - truth["s0_deg"])) / sol["sigma"]["s0_deg"]
     assert abs(z) < 4, f"s0 error {z:.2f} sigma"
     # rows continue after the garbage: updates beyond line 1003
     assert max(s["row"] for s in streamed) > 1100
@@ -211,24 +216,24 @@ def test_gentime_kernel_and_periodic_extension_match_the_batch_model(pass2):
     rows = slice(0, 200)
     tt = tab.t_pred[rows] - lin.t + 1e-4          # off the transit: r ~ 1e-4 s, a non-trivial residual
     dirs = tab.directions[tab.source[rows]]
-    r, J = sq._table_kernel_call(f.layout, p, lin.chain, tt, dirs, tab.slit[rows] - 1)
+    r, J = residual_jacobian(f.layout, p, lin.chain, tt, dirs, tab.slit[rows] - 1)
     _, fj = batch._kernels(FixedAxis, 1)
     n = tt.size
-    shared = {k: jnp.asarray(float(v)) for k, v in p.items() if k not in sq.CHAIN}
-    chain = {k: jnp.asarray(np.full(n, float(lin.chain[j]))) for j, k in enumerate(sq.CHAIN)}
+    shared = {k: jnp.asarray(float(v)) for k, v in p.items() if k not in CHAIN}
+    chain = {k: jnp.asarray(np.full(n, float(lin.chain[j]))) for j, k in enumerate(CHAIN)}
     rb, (js, jc) = fj(shared, chain, jnp.asarray(tt), jnp.asarray(dirs), jnp.asarray(tab.slit[rows] - 1),
                       jnp.asarray(np.zeros(n)))
-    Jb = np.column_stack([np.asarray(jc[k] if k in sq.CHAIN else js[k]) for k in f.layout.free])
+    Jb = np.column_stack([np.asarray(jc[k] if k in CHAIN else js[k]) for k in f.layout.free])
     dr = float(np.max(np.abs(r - np.asarray(rb))))
     dj = float(np.max(np.abs(J - Jb) / np.max(np.abs(Jb), axis=0)))
     assert dr < 1e-13, f"residual differs by {dr:.2e} s"
     assert dj < 1e-9, f"Jacobian differs by {dj:.2e} (relative to each column's scale)"
     # periodic extension of the last spin period over the next 8 s, against a fresh prediction
     t0 = tab.t_b - 0.5
-    base = sq.Gentime(f.layout, lin, tab.directions, t0 - 8.0, t0, f.sensor, tab.set_id)
+    base = Gentime(f.layout, lin, tab.directions, t0 - 8.0, t0, f.sensor, tab.set_id)
     rows_p = base.rows_last_period(np.zeros(f.layout.n))
-    ext = sq.Gentime(f.layout, lin, tab.directions, t0, t0 + 8.0, f.sensor, tab.set_id, periodic=rows_p)
-    ref = sq.Gentime(f.layout, lin, tab.directions, t0, t0 + 8.0, f.sensor, tab.set_id)
+    ext = Gentime(f.layout, lin, tab.directions, t0, t0 + 8.0, f.sensor, tab.set_id, periodic=rows_p)
+    ref = Gentime(f.layout, lin, tab.directions, t0, t0 + 8.0, f.sensor, tab.set_id)
     assert ext.t_pred.size == ref.t_pred.size > 100, (ext.t_pred.size, ref.t_pred.size)
     assert np.array_equal(ext.source * 4 + ext.slit, ref.source * 4 + ref.slit)
     d = float(np.max(np.abs(ext.t_pred - ref.t_pred)))

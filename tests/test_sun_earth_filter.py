@@ -314,11 +314,13 @@ def test_ekf_and_ukf_agree(ekf_runs):
 def test_rts_matches_slit_smoother_where_transitions_coincide():
     """Without rate terms the layout's F is the slit filter's Taylor transition: the two RTS
     smoothers must give the same result on the same history (a random, consistent one)."""
-    from spintrack.filters.scanner import sequential as sq
+    from spintrack.filters.estimation.kalman import joseph_update, wrap180
+    from spintrack.filters.scanner.results import rts_smooth as slit_rts_smooth
+    from spintrack.filters.scanner.state import Layout, ProcessNoise
     from spintrack.filters.explorer.sun_earth_filter import rts_smooth
 
     free = ("xi1_deg", "xi2_deg", "s0_deg", "sdot_deg_s")
-    mine, slit = SunEarthLayout(free), sq.Layout(free)
+    mine, slit = SunEarthLayout(free), Layout(free)
     rng = np.random.default_rng(5)
     noise = SunEarthProcessNoise()
     t = np.cumsum(rng.uniform(0.5, 3.0, 40))
@@ -332,11 +334,11 @@ def test_rts_matches_slit_smoother_where_transitions_coincide():
         h["P_prior"].append(P.copy())
         H = rng.standard_normal(4)
         S = float(H @ P @ H + 1e-6)
-        x, P = sq.joseph_update(x, P, H, rng.standard_normal() * 1e-3, S, 1e-6)
+        x, P = joseph_update(x, P, H, rng.standard_normal() * 1e-3, S, 1e-6)
         h["x_post"].append(x.copy())
         h["P_post"].append(P.copy())
-    a, b = rts_smooth(mine, h), sq.rts_smooth(slit, h, sq.ProcessNoise())
-    dx = max(float(np.abs(sq.wrap180(np.asarray(u) - np.asarray(v))).max()) for u, v in zip(a["x"], b["x"]))
+    a, b = rts_smooth(mine, h), slit_rts_smooth(slit, h, ProcessNoise())
+    dx = max(float(np.abs(wrap180(np.asarray(u) - np.asarray(v))).max()) for u, v in zip(a["x"], b["x"]))
     dP = max(float(np.abs(np.asarray(u) - np.asarray(v)).max()) for u, v in zip(a["P"], b["P"]))
     assert dx < 1e-10 and dP < 1e-14, (dx, dP)
     assert np.all(np.diag(a["P"][0]) <= np.diag(h["P_post"][0]) + 1e-18)   # smoothing never loses information

@@ -85,7 +85,10 @@ def cmd_track(args) -> int:
 
     import numpy as np
 
-    from spintrack.filters.scanner import sequential as sq
+    from spintrack.filters.estimation import batch
+    from spintrack.filters.scanner.results import result_of, truth_state_errors
+    from spintrack.filters.scanner.state import FilterSettings, Layout, ProcessNoise
+    from spintrack.filters.scanner.tracker import Tracker, batch_initializer
     from spintrack.filters.io.config import load_config
     from spintrack.filters.estimation.consistency import consistency_block
     from spintrack.models.errors import InputError
@@ -98,13 +101,13 @@ def cmd_track(args) -> int:
     free = ([f.strip() for f in args.free.split(",") if f.strip()] if args.free
             else list(dict.fromkeys(list(config.solve.free) + ["sddot_deg_s2"])))
     try:
-        layout = sq.Layout(free)
+        layout = Layout(free)
     except (KeyError, ValueError) as exc:
         raise UsageError(f"--free: {exc}") from None
     if args.labels_from_truth and not args.truth:
         raise UsageError("--labels-from-truth needs --truth")
-    noise = sq.ProcessNoise() if args.axis_noise is None else sq.ProcessNoise(axis_arcsec_per_sqrt_h=args.axis_noise)
-    settings = sq.FilterSettings(kind=args.filter, sigma_us=config.sensor.transit_sigma_us, process=noise)
+    noise = ProcessNoise() if args.axis_noise is None else ProcessNoise(axis_arcsec_per_sqrt_h=args.axis_noise)
+    settings = FilterSettings(kind=args.filter, sigma_us=config.sensor.transit_sigma_us, process=noise)
 
     truth = None
     if args.truth:
@@ -136,7 +139,7 @@ def cmd_track(args) -> int:
         src = [r.get("source") for r in trows]
         sl = np.array([r.get("slit") or 0 for r in trows], dtype=np.int64)
         labels = lambda idx: ([src[i] for i in idx], sl[idx])  # noqa: E731
-    init = sq.batch_initializer(config, layout.free, labels=labels, rotation=rotation, frame=config.frame)
+    init = batch_initializer(config, layout.free, labels=labels, rotation=rotation, frame=config.frame)
 
     out = sys.stdout
 
@@ -167,8 +170,8 @@ def cmd_track(args) -> int:
             res = track_tape_scan(tape, config, layout.free, settings, initializer=init, inflate=args.inflate,
                                   smooth=args.smooth, rotation=rotation, on_event=on_event)
         else:
-            tr = sq.Tracker(epoch, config, layout.free, settings, initializer=init, inflate=args.inflate,
-                            rotation=rotation, on_update=on_update, on_event=on_event)
+            tr = Tracker(epoch, config, layout.free, settings, initializer=init, inflate=args.inflate,
+                         rotation=rotation, on_update=on_update, on_event=on_event)
             if rows is None:
                 for i, (sid, t, kind, w) in enumerate(zip(tape.set_id.tolist(), tape.t.tolist(),
                                                           tape.kind.tolist(), tape.width.tolist())):
@@ -179,14 +182,14 @@ def cmd_track(args) -> int:
                     tr.push(row.set_id, row.t, row.kind, row.width, i)
                     i += 1
             tr.finish()
-            res = sq.result_of(tr, smooth=args.smooth)
+            res = result_of(tr, smooth=args.smooth)
     except RuntimeError as exc:
         raise InputError(args.tape if args.tape != "-" else "<stdin>", None, str(exc)) from None
 
     errors = covs = None
     if truth is not None:
         tp = {k: float(v) for k, v in truth["parameters"].items()}
-        errors, covs = sq.truth_state_errors(res, tp)
+        errors, covs = truth_state_errors(res, tp)
     cons = consistency_block(res.updates, errors, covs)
     use_smooth = args.smooth and res.smoothed_parameters is not None
     params = res.smoothed_parameters if use_smooth else res.parameters
@@ -201,7 +204,7 @@ def cmd_track(args) -> int:
                            identified=[{"source": s, "slit": sl, "n": n} for (s, sl), n in
                                        sorted(identified.items(), key=lambda kv: (-kv[1], kv[0]))],
                            consistency=cons)
-    doc["filter_parameters"] = {k: float(res.parameters[k]) for k in sq.batch.model_parameters()}
+    doc["filter_parameters"] = {k: float(res.parameters[k]) for k in batch.model_parameters()}
     doc["filter_sigma"] = res.sigma()
     doc["covariance"] = {"labels": list(layout.free),
                          "matrix": (res.smoothed_covariance if use_smooth else res.covariance).tolist()}

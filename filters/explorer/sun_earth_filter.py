@@ -1,10 +1,10 @@
 """Sequential EKF / UKF over Explorer XI's sun-sensor and earth-sensor rows (issue 7; seed 000).
 
-The Kalman machinery is the slit filter's (:mod:`spintrack.filters.scanner.sequential`): the
+The Kalman machinery is the slit filter's (:mod:`spintrack.filters.scanner.filter`): the
 scalar Joseph update :func:`spintrack.filters.estimation.kalman.joseph_update`, filterpy's
 :class:`MerweScaledSigmaPoints` and :func:`unscented_transform` for the UKF,
 a Rauch-Tung-Striebel smoother of the same form as
-:func:`spintrack.filters.scanner.sequential.rts_smooth` (that one hard-codes the slit layout's
+:func:`spintrack.filters.scanner.results.rts_smooth` (that one hard-codes the slit layout's
 transition, so the same recursion is written here over this layout's
 ``F``), consistency statistics from :mod:`spintrack.filters.estimation.consistency`. What is
 pluggable is the measurement model and the state.

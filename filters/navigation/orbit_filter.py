@@ -10,7 +10,7 @@ both at once, transit by transit, in time order, with the state
   time of the current transit* (TDB seconds ``tau`` after the orbit epoch);
 - ``xi1, xi2`` (deg): the spin-axis angles (Chapter 3 I.A, ICRF), carried
   from set to set as a random walk (default: the report's drift, 14 arcmin
-  in 28 days, :data:`spintrack.filters.scanner.sequential.DRIFT_ARCSEC_PER_SQRT_H`);
+  in 28 days, :data:`spintrack.filters.scanner.state.DRIFT_ARCSEC_PER_SQRT_H`);
 - ``s, sdot`` (deg, deg/s): the azimuth and spin rate *about the data set's
   reference time* (its first transit, tape seconds) -- a linear change of
   coordinates of the Taylor chain of Chapter 3 eq. (2), so that inside a set
@@ -47,11 +47,11 @@ jax autodiff of :func:`spintrack.models.orbit.measurements.slit_normal` (one vma
 kernel); the predicted time is ``t_c = t - g / (dg/dt)`` (stars: two Newton
 steps from the measured time, < 1e-12 s).
 
-**Linearisation** (as :mod:`spintrack.filters.scanner.sequential`'s GENTIME tables): the rows
+**Linearisation** (as :mod:`spintrack.filters.scanner.gentime`'s tables): the rows
 of a data set are linearised in one batch at the state when the set starts;
 the predicted time under the current state is ``t_c + H (x - x_lin)``.  A
 set's remaining rows are re-linearised when the attitude has moved from its
-linearisation point by more than :data:`spintrack.filters.scanner.sequential.RELINEARISE`
+linearisation point by more than :data:`spintrack.filters.scanner.state.RELINEARISE`
 (second-order terms < 3e-9 s) or the position from the reference trajectory by
 more than ``reference_tolerance_km``.
 
@@ -87,7 +87,7 @@ first nights (a 2.4 m/s prior error drifts ~1000 km along-track in three days) t
 batch by several sigma; the second pass brings it to ~0.1 sigma (tests/test_orbit_filter.py).
 **Smoother**: Rauch-Tung-Striebel over the stored priors and posteriors with
 the stored transition matrices (:func:`rts_smooth_transitions`; the same
-recursion as :func:`spintrack.filters.scanner.sequential.rts_smooth`, whose transition is the
+recursion as :func:`spintrack.filters.scanner.results.rts_smooth`, whose transition is the
 attitude Layout's Taylor shift and cannot carry the orbit's Phi or the per-set
 re-initialisation).
 """
@@ -100,7 +100,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from spintrack.filters.estimation.consistency import mean_bounds95, nis_summary
-from spintrack.filters.scanner.sequential import ARCSEC_DEG, DRIFT_ARCSEC_PER_SQRT_H, RELINEARISE
+from spintrack.filters.scanner.state import ARCSEC_DEG, DRIFT_ARCSEC_PER_SQRT_H, RELINEARISE
 from spintrack.filters.estimation.kalman import joseph_update
 
 __all__ = [

@@ -137,38 +137,40 @@ def rerun_filter(doc, tape, config, truth=None, inflate=100.0):
     """Per-update NIS, innovations, S and (with a truth) NEES of a filter
     solution, recomputed by running the engine that wrote it (the file's
     ``engine``: :func:`spintrack.filters.scanner.scan_engine.track_tape_scan` for "scan", else
-    :class:`spintrack.filters.scanner.sequential.Tracker` pulse by pulse) with the settings in
+    :class:`spintrack.filters.scanner.tracker.Tracker` pulse by pulse) with the settings in
     the file (filter kind, free set, process noise; the initial-covariance
     inflation is not stored: ``inflate``, track's default)."""
-    from spintrack.filters.scanner import sequential as sq
     from spintrack.filters.estimation.consistency import nees
+    from spintrack.filters.scanner.results import result_of, truth_state_errors
+    from spintrack.filters.scanner.state import FilterSettings, Layout, ProcessNoise
+    from spintrack.filters.scanner.tracker import Tracker, batch_initializer
 
     kind = str(doc["method"]).split("+")[0]
     pn = doc.get("process_noise") or {}
-    noise = sq.ProcessNoise(axis_arcsec_per_sqrt_h=pn.get("axis_arcsec_per_sqrt_h", sq.ProcessNoise().axis_arcsec_per_sqrt_h),
-                            slit_arcsec_per_sqrt_h=pn.get("slit_arcsec_per_sqrt_h", 0.0))
-    settings = sq.FilterSettings(kind=kind, sigma_us=config.sensor.transit_sigma_us, process=noise)
-    layout = sq.Layout(list(doc["free"]))
+    noise = ProcessNoise(axis_arcsec_per_sqrt_h=pn.get("axis_arcsec_per_sqrt_h", ProcessNoise().axis_arcsec_per_sqrt_h),
+                         slit_arcsec_per_sqrt_h=pn.get("slit_arcsec_per_sqrt_h", 0.0))
+    settings = FilterSettings(kind=kind, sigma_us=config.sensor.transit_sigma_us, process=noise)
+    layout = Layout(list(doc["free"]))
     rotation = None
     if config.frame == "mean-of-date":
         from spintrack.models.ephemeris import mean_of_date_rotation
         from spintrack.models.timescales import time_from_utc
 
         rotation = mean_of_date_rotation(time_from_utc(tape.epoch))
-    init = sq.batch_initializer(config, layout.free, rotation=rotation, frame=config.frame)
+    init = batch_initializer(config, layout.free, rotation=rotation, frame=config.frame)
     if doc.get("engine") == "scan":          # the engine that wrote the file (spintrack track's default)
         from spintrack.filters.scanner.scan_engine import track_tape_scan
 
         res = track_tape_scan(tape, config, layout.free, settings, initializer=init, inflate=inflate,
                               rotation=rotation)
     else:
-        tr = sq.Tracker(tape.epoch, config, layout.free, settings, initializer=init, inflate=inflate,
-                        rotation=rotation)
+        tr = Tracker(tape.epoch, config, layout.free, settings, initializer=init, inflate=inflate,
+                     rotation=rotation)
         for i, (sid, t, kind_, w) in enumerate(zip(tape.set_id.tolist(), tape.t.tolist(), tape.kind.tolist(),
                                                    tape.width.tolist())):
             tr.push(sid, t, kind_, w, i)
         tr.finish()
-        res = sq.result_of(tr, smooth=False)
+        res = result_of(tr, smooth=False)
     out = {"t_s": np.array([u.t for u in res.updates]), "nis": np.array([u.nis for u in res.updates]),
            "innovation_us": np.array([u.innovation_s for u in res.updates]) * 1e6,
            "S_us2": np.array([u.S_s2 for u in res.updates]) * 1e12}
@@ -184,7 +186,7 @@ def rerun_filter(doc, tape, config, truth=None, inflate=100.0):
     except (KeyError, IndexError, ValueError, TypeError):
         pass
     if truth is not None:
-        errors, covs = sq.truth_state_errors(res, {k: float(v) for k, v in truth["parameters"].items()})
+        errors, covs = truth_state_errors(res, {k: float(v) for k, v in truth["parameters"].items()})
         out["nees"] = nees(errors, covs)
         out["nees_dim"] = int(errors.shape[1])
     return out

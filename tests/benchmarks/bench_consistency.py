@@ -30,7 +30,8 @@ from tests.benchmarks.bench_sequential import FREE, _d, _labels_init, _sim
 def consistency_mc(n_passes=100, noise_rate=50.0, inflate=100.0, seed0=1000, kinds=("ekf", "ukf")):
     from scipy.stats import chi2
 
-    from spintrack.filters.scanner import sequential as sq
+    from spintrack.filters.scanner.state import FilterSettings, Layout, ProcessNoise
+    from spintrack.filters.scanner.tracker import track_tape
     from spintrack.filters.estimation.consistency import gated_mean_bounds95, mean_bounds95
 
     rng = np.random.default_rng(5)
@@ -41,15 +42,15 @@ def consistency_mc(n_passes=100, noise_rate=50.0, inflate=100.0, seed0=1000, kin
         truth = sim.truth["parameters"]
         rows = np.flatnonzero(np.asarray(tape.set_id) == 1)
         (params, cov), info = _labels_init(cfg, sim)(tape.select(rows), rows)
-        layout = sq.Layout(FREE)
+        layout = Layout(FREE)
         P0 = cov * inflate
         x = np.array([truth[k] for k in layout.free]) + np.linalg.cholesky(P0) @ rng.standard_normal(layout.n)
         p0 = {**params, **{k: float(v) for k, v in zip(layout.free, x)}}
         p0.update({k: truth[k] for k in truth if k not in layout.free and k in p0})
         for kind in kinds:
             r = runs[kind]
-            res = sq.track_tape(tape, cfg, FREE, sq.FilterSettings(kind=kind, process=sq.ProcessNoise.none()),
-                                initial=(p0, P0, info["sources"], info["counts"]), inflate=1.0)
+            res = track_tape(tape, cfg, FREE, FilterSettings(kind=kind, process=ProcessNoise.none()),
+                             initial=(p0, P0, info["sources"], info["counts"]), inflate=1.0)
             r["nis"] += [u.nis for u in res.updates]
             r["lim"] += [u.nis_limit for u in res.updates]
             r["noise"] += sum(1 for u in res.updates if sim.source[u.row] is None)

@@ -40,10 +40,10 @@ def _sim(n_sets, seed, **changes):
 
 
 def _labels_init(cfg, sim):
-    from spintrack.filters.scanner import sequential as sq
+    from spintrack.filters.scanner.tracker import batch_initializer
 
     src, sl = list(sim.source), np.asarray(sim.slit)
-    return sq.batch_initializer(cfg, FREE, labels=lambda rows: ([src[i] for i in rows], sl[rows]))
+    return batch_initializer(cfg, FREE, labels=lambda rows: ([src[i] for i in rows], sl[rows]))
 
 
 def _d(k, a, b):
@@ -54,14 +54,15 @@ def _d(k, a, b):
 
 def agreement(n_sets=8, seed=269):
     from spintrack.filters.estimation import batch
-    from spintrack.filters.scanner import sequential as sq
+    from spintrack.filters.scanner.state import FilterSettings, ProcessNoise
+    from spintrack.filters.scanner.tracker import track_tape
 
     sim, tape, cfg = _sim(n_sets, seed)
     truth = {k: v for k, v in sim.truth["parameters"].items() if k not in ("ra_deg", "dec_deg")}
     out = {}
     for kind in ("ekf", "ukf"):
-        res = sq.track_tape(tape, cfg, FREE, sq.FilterSettings(kind=kind, process=sq.ProcessNoise.none()),
-                            initializer=_labels_init(cfg, sim), inflate=1e4, smooth=True)
+        res = track_tape(tape, cfg, FREE, FilterSettings(kind=kind, process=ProcessNoise.none()),
+                         initializer=_labels_init(cfg, sim), inflate=1e4, smooth=True)
         sources = [None] * len(tape)
         slits = np.zeros(len(tape), dtype=np.int64)
         for u in res.updates:
@@ -88,7 +89,8 @@ def consistency(n_passes=20, noise_rate=50.0, kinds=("ekf", "ukf"), seed0=1000, 
     The gate (0.999) truncates the NIS: its expected mean is then 0.988, not 1."""
     from scipy.stats import chi2
 
-    from spintrack.filters.scanner import sequential as sq
+    from spintrack.filters.scanner.state import FilterSettings, ProcessNoise
+    from spintrack.filters.scanner.tracker import track_tape
     from spintrack.filters.estimation.consistency import mean_bounds95
 
     out = {}
@@ -99,9 +101,9 @@ def consistency(n_passes=20, noise_rate=50.0, kinds=("ekf", "ukf"), seed0=1000, 
         for kind in kinds:
             r = runs[kind]
             try:
-                res = sq.track_tape(tape, cfg, FREE, sq.FilterSettings(kind=kind, process=sq.ProcessNoise.none(),
-                                                                       clutter_test=clutter_test),
-                                    initializer=_labels_init(cfg, sim), inflate=inflate)
+                res = track_tape(tape, cfg, FREE, FilterSettings(kind=kind, process=ProcessNoise.none(),
+                                                                 clutter_test=clutter_test),
+                                 initializer=_labels_init(cfg, sim), inflate=inflate)
             except RuntimeError as exc:          # never acquired: counted, not averaged
                 r.setdefault("failed", []).append((seed0 + seed, str(exc)[:200]))
                 continue
@@ -137,8 +139,9 @@ def robustness(seed=31, gap_s=30.0, spin_error=0.005, noise_rate=300.0, n_sets=6
     pulses/s without it 15 % of the updates are wrong pulses and the clean start diverges after
     the gap). Both engines: the per-pulse tracker (keys ``clean``, ``wrong spin``) and the scan engine, the
     default of ``track`` for a tape file (``scan clean``, ``scan wrong spin``)."""
-    from spintrack.filters.scanner import scan_engine as sf
-    from spintrack.filters.scanner import sequential as sq
+    from spintrack.filters.scanner.scan_engine import track_tape_scan
+    from spintrack.filters.scanner.state import FilterSettings
+    from spintrack.filters.scanner.tracker import batch_initializer, track_tape
 
     sim, tape, cfg = _sim(n_sets, seed, noise_rate_hz=noise_rate)
     truth = {k: v for k, v in sim.truth["parameters"].items()}
@@ -148,15 +151,15 @@ def robustness(seed=31, gap_s=30.0, spin_error=0.005, noise_rate=300.0, n_sets=6
     init = _labels_init(cfg, sim)
     src = list(sim.source)
     sl = np.asarray(sim.slit)
-    init_sub = sq.batch_initializer(cfg, FREE, labels=lambda rows: ([src[keep[i]] for i in rows], sl[keep[rows]]))
+    init_sub = batch_initializer(cfg, FREE, labels=lambda rows: ([src[keep[i]] for i in rows], sl[keep[rows]]))
     rows1 = np.flatnonzero(sub.set_id == 1)
     (p, cov), info = init_sub(sub.select(rows1), rows1)
     out = {"gap_s": gap_s, "noise_rate_hz": noise_rate, "spin_error": spin_error, "pulses": int(len(sub))}
     starts = (("clean", dict(p)), ("wrong spin", {**p, "sdot_deg_s": p["sdot_deg_s"] * (1 + spin_error)}))
-    runs = [(name, sq.track_tape, start) for name, start in starts]
-    runs += [("scan " + name, sf.track_tape_scan, start) for name, start in starts]
+    runs = [(name, track_tape, start) for name, start in starts]
+    runs += [("scan " + name, track_tape_scan, start) for name, start in starts]
     for name, engine, start in runs:
-        res = engine(sub, cfg, FREE, sq.FilterSettings(clutter_test=clutter_test), initializer=init_sub,
+        res = engine(sub, cfg, FREE, FilterSettings(clutter_test=clutter_test), initializer=init_sub,
                      initial=(start, cov, info["sources"], info["counts"]), inflate=100.0)
         e = np.array([_d(k, res.parameters[k], truth[k]) for k in FREE])
         sig = np.sqrt(np.diag(res.covariance))
@@ -182,20 +185,21 @@ def speed(seed=7, repeats=3):
     batch solution and its identified sources), after one warm-up pass (jit compilation).
     ``stream``: rows pushed one at a time through :meth:`Tracker.push` as they would arrive;
     ``file``: :func:`track_tape` on the whole tape (the same per-pulse path). Best of ``repeats``."""
-    from spintrack.filters.scanner import sequential as sq
+    from spintrack.filters.scanner.state import FilterSettings
+    from spintrack.filters.scanner.tracker import Tracker, track_tape
 
     sim, tape, cfg, initial = _speed_setup(seed)
     rows = list(zip(tape.set_id.tolist(), tape.t.tolist(), tape.kind.tolist(), tape.width.tolist()))
     out = {"pulses": int(np.sum(tape.kind == "pulse")), "rows": len(rows)}
     for kind in ("ekf", "ukf"):
-        settings = sq.FilterSettings(kind=kind)
-        sq.track_tape(tape, cfg, FREE, settings, initial=initial)   # warm-up (jit, ephemeris)
+        settings = FilterSettings(kind=kind)
+        track_tape(tape, cfg, FREE, settings, initial=initial)      # warm-up (jit, ephemeris)
         best_f = best_s = np.inf
         for _ in range(repeats):
             t0 = time.perf_counter()
-            res = sq.track_tape(tape, cfg, FREE, settings, initial=initial)
+            res = track_tape(tape, cfg, FREE, settings, initial=initial)
             best_f = min(best_f, time.perf_counter() - t0)
-            tr = sq.Tracker(tape.epoch, cfg, FREE, settings, initial=initial)
+            tr = Tracker(tape.epoch, cfg, FREE, settings, initial=initial)
             t0 = time.perf_counter()
             for i, (sid, t, k, w) in enumerate(rows):
                 tr.push(sid, t, k, w, i)
@@ -211,7 +215,7 @@ def speed(seed=7, repeats=3):
 def filterpy_peer(sp, tape, cfg, initial, alpha=None):
     """filterpy's own UnscentedKalmanFilter (MerweScaledSigmaPoints, same alpha/beta/kappa) with plain
     numpy ``fx`` (the Taylor transition) and ``hx`` (the predicted pulse time of the associated source
-    and slit, :func:`spintrack.filters.scanner.sequential.transit_residual` with numpy), driven pulse by pulse over the
+    and slit, :func:`spintrack.filters.scanner.measurement.transit_residual` with numpy), driven pulse by pulse over the
     pulses our UKF associated, same initial state, process and timing noise. Returns its updates per
     second, ours (all pulses and association included, per associated pulse) and the two final
     estimates' difference in our sigmas. ``alpha``: the peer's sigma-point spread (default ours,
@@ -221,13 +225,15 @@ def filterpy_peer(sp, tape, cfg, initial, alpha=None):
     sigma."""
     from filterpy.kalman import MerweScaledSigmaPoints, UnscentedKalmanFilter
 
-    from spintrack.filters.scanner import sequential as sq
+    from spintrack.filters.estimation.kalman import wrap180
+    from spintrack.filters.scanner.measurement import PARAM_ORDER, transit_residual
+    from spintrack.filters.scanner.state import process_covariance, state_from_epoch, taylor_shift
 
     tr = sp["ukf_tracker"]
     f = tr.filter
     L = f.layout
     seg = tr.segments[-1]
-    st0 = sq.state_from_epoch(L, initial[0], np.asarray(initial[1]) * tr.inflate, seg.start_t)
+    st0 = state_from_epoch(L, initial[0], np.asarray(initial[1]) * tr.inflate, seg.start_t)
     fixed = st0.params(L)
     settings = f.settings
     n = L.n
@@ -237,12 +243,12 @@ def filterpy_peer(sp, tape, cfg, initial, alpha=None):
 
     def fx(x, dt):
         y = x.copy()
-        y[L.i_chain] = (sq._shift(4, dt) @ np.concatenate([x[L.i_chain], tail]))[:L.nc]
+        y[L.i_chain] = (taylor_shift(4, dt) @ np.concatenate([x[L.i_chain], tail]))[:L.nc]
         return y
 
     def hx(x, direction, slit_index):
-        q = [x[L.index[k]] if k in L.index else fixed[k] for k in sq.PARAM_ORDER]
-        return np.array([-sq.transit_residual(np, q, 0.0, direction, slit_index)])   # predicted - observed time
+        q = [x[L.index[k]] if k in L.index else fixed[k] for k in PARAM_ORDER]
+        return np.array([-transit_residual(np, q, 0.0, direction, slit_index)])   # predicted - observed time
 
     ukf = UnscentedKalmanFilter(dim_x=n, dim_z=1, dt=0.0, hx=hx, fx=fx, points=pts)
     ukf.x = st0.x.copy()
@@ -261,7 +267,7 @@ def filterpy_peer(sp, tape, cfg, initial, alpha=None):
     t0 = time.perf_counter()
     for t, d, j in jobs:
         dt = t - t_prev
-        ukf.Q = sq.process_covariance(L, settings.process, dt)
+        ukf.Q = process_covariance(L, settings.process, dt)
         ukf.predict(dt=dt)
         ukf.update(np.array([0.0]), direction=d, slit_index=j)
         t_prev = t
@@ -271,7 +277,7 @@ def filterpy_peer(sp, tape, cfg, initial, alpha=None):
     st = f.state
     diff = ukf.x - st.x
     if L.i_s is not None:
-        diff[L.i_s] = sq.wrap180(diff[L.i_s])
+        diff[L.i_s] = wrap180(diff[L.i_s])
     return {"peer_updates_per_s": peer_rate, "ours_updates_per_s": ours, "speedup": ours / peer_rate,
             "ours_pulses_per_s": sp["ukf_stream"], "max_diff_sigma": float(np.max(np.abs(diff) / np.sqrt(np.diag(st.P)))),
             "updates": len(jobs)}
@@ -285,10 +291,11 @@ def scan_speed(seed=7, repeats=10, n_sets=(4, 8)):
     after its warm-up) and the load average at the time; its agreement with the per-pulse engine on the same
     tape: max |scan - per-pulse| / sigma over the free parameters and the rows associated differently. The
     timed region ends with :func:`track_tape_scan`'s result; its Update records and its history are built
-    when first read (:class:`spintrack.filters.scanner.scan_engine.LazyUpdates`, :class:`spintrack.filters.scanner.sequential.LazyHistory`):
+    when first read (:class:`spintrack.filters.scanner.records.LazyUpdates`, :class:`spintrack.filters.scanner.results.LazyHistory`):
     ``pulses_per_s_records`` includes building both."""
-    from spintrack.filters.scanner import scan_engine as sf
-    from spintrack.filters.scanner import sequential as sq
+    from spintrack.filters.scanner.scan_engine import track_tape_scan
+    from spintrack.filters.scanner.state import FilterSettings
+    from spintrack.filters.scanner.tracker import track_tape
 
     out = {}
     for ns in n_sets:
@@ -299,17 +306,17 @@ def scan_speed(seed=7, repeats=10, n_sets=(4, 8)):
         initial = (p, cov, info["sources"], info["counts"])
         n_p = int(np.sum(tape.kind == "pulse"))
         for kind in ("ekf", "ukf"):
-            settings = sq.FilterSettings(kind=kind)
-            sq.track_tape(tape, cfg, FREE, settings, initial=initial)                # warm-up (jit, tables)
+            settings = FilterSettings(kind=kind)
+            track_tape(tape, cfg, FREE, settings, initial=initial)                   # warm-up (jit, tables)
             t0 = time.perf_counter()
-            ref = sq.track_tape(tape, cfg, FREE, settings, initial=initial)
+            ref = track_tape(tape, cfg, FREE, settings, initial=initial)
             per_pulse = n_p / (time.perf_counter() - t0)
-            sf.track_tape_scan(tape, cfg, FREE, settings, initial=initial)          # warm-up (jit)
+            track_tape_scan(tape, cfg, FREE, settings, initial=initial)              # warm-up (jit)
             best = best_cpu = best_rec = np.inf
             walls = []
             for _ in range(repeats):
                 t0, c0 = time.perf_counter(), time.process_time()
-                res = sf.track_tape_scan(tape, cfg, FREE, settings, initial=initial)
+                res = track_tape_scan(tape, cfg, FREE, settings, initial=initial)
                 t1, c1 = time.perf_counter(), time.process_time()
                 len(res.updates[:1])                                                 # the Update records
                 len(res.history["P_post"])                                           # and the history

@@ -1,0 +1,197 @@
+"""The star-scanner filter's state: which parameters it holds, how they propagate, process noise, settings.
+
+The state (seed 001, Chapter 3 I.A, fixed-axis model) is the free parameters of
+:func:`spintrack.filters.estimation.batch.model_parameters` in that order (:class:`Layout`): the axis
+angles ``xi1_deg``, ``xi2_deg``, the azimuth Taylor terms of :data:`CHAIN` *about the state's time* (the free
+ones a prefix of the chain; the fixed tail keeps its value and is carried along exactly) and the slit angles.
+Over ``dt`` the azimuth terms follow the Taylor shift (:func:`taylor_shift`, exact for the cubic azimuth), the
+axis and slit angles are random walks (:class:`ProcessNoise`; the axis default is the report's drift, 14 arcmin
+in 28 days). Shared by both engines, the per-pulse :mod:`~spintrack.filters.scanner.filter` and the batched
+:mod:`~spintrack.filters.scanner.scan_engine`; docs/sequential.md has the model.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from spintrack.filters.estimation import batch
+from spintrack.models.attitude import FixedAxis
+
+
+CHAIN = ("s0_deg", "sdot_deg_s", "sddot_deg_s2", "sdddot_deg_s3")
+ARCSEC_DEG = 1.0 / 3600.0
+DRIFT_ARCSEC_PER_SQRT_H = 14.0 * 60.0 / math.sqrt(28.0 * 24.0)   # Chapter 3 II.B: < 14 arcmin in 28 days
+# relinearisation tolerances (deg, deg/s, ...): second-order term of the transit time below ~1e-8 s
+RELINEARISE = {"xi1_deg": 1e-2, "xi2_deg": 1e-2, "s0_deg": 1e-2, "sdot_deg_s": 5e-3, "sddot_deg_s2": 5e-4,
+               "sdddot_deg_s3": 5e-5, "gamma_deg": 1e-2, "sigma_deg": 1e-2, "epsilon_deg": 1e-2}
+
+
+def taylor_shift(n: int, tau: float) -> np.ndarray:
+    """(n, n) Taylor shift: terms about t -> terms about t + tau,
+    ``M[m, k] = tau^(k-m) / (k-m)!`` (:func:`spintrack.filters.estimation.batch._shift_matrix`)."""
+    t2 = tau * tau / 2.0
+    M = np.array([[1.0, tau, t2, t2 * tau / 3.0], [0.0, 1.0, tau, t2], [0.0, 0.0, 1.0, tau], [0.0, 0.0, 0.0, 1.0]])
+    return M[:n, :n]
+
+
+# ------------------------------------------------------------------ configuration
+@dataclass(frozen=True)
+class ProcessNoise:
+    """Random-walk process noise in physical units.
+
+    ``axis_arcsec_per_sqrt_h``: xi1, xi2 (default: the report's drift,
+    32.4 arcsec/sqrt(h)); ``slit_arcsec_per_sqrt_h``: Gamma, sigma, epsilon;
+    ``spin_accel_deg_s2_per_sqrt_s``: white noise on the highest free azimuth
+    term (units of that term per sqrt(s), the term's own units)."""
+
+    axis_arcsec_per_sqrt_h: float = DRIFT_ARCSEC_PER_SQRT_H
+    slit_arcsec_per_sqrt_h: float = 0.0
+    spin_accel_per_sqrt_s: float = 0.0
+
+    @classmethod
+    def none(cls) -> "ProcessNoise":
+        return cls(0.0, 0.0, 0.0)
+
+
+@dataclass(frozen=True)
+class FilterSettings:
+    kind: str = "ekf"                      # "ekf" or "ukf"
+    sigma_us: float = 30.0                 # timing noise of a transit (config [sensor] transit_sigma_us)
+    gate_probability: float = 0.999        # chi-square gate on the NIS (1 dof)
+    window_min_s: float = 300e-6           # smallest association half-window
+    process: ProcessNoise = field(default_factory=ProcessNoise)
+    divergence_window: int = 50            # updates in the windowed NIS test
+    divergence_probability: float = 1e-6   # two-sided tail of the windowed NIS bound that declares divergence
+    starve_scans: float = 3.0              # no association over this many spin periods while transits passed
+    clutter_test: bool = True              # the best candidate must beat the measured clutter density
+    lookahead: bool = True                 # hold an association until its gate closes (best pulse wins)
+    width_test: bool = True                # pulse width joins the likelihood (learned per source/slit and for clutter)
+    min_source_posterior: float = 0.95     # a (source, slit) is used only while a pulse in its gate is its own
+                                           # with at least this probability (its P_D against the clutter rate)
+    ukf_alpha: float = 1e-3
+    ukf_beta: float = 2.0
+    ukf_kappa: float | None = None         # default 3 - n
+
+
+class Layout:
+    """Which parameters are in the state, in :func:`spintrack.filters.estimation.batch.model_parameters` order."""
+
+    def __init__(self, free: Sequence[str], model=FixedAxis):
+        if model is not FixedAxis:
+            raise ValueError("the sequential filters support the fixed-axis model only")
+        names = batch.model_parameters(model)
+        unknown = [k for k in free if k not in names]
+        if unknown:
+            raise KeyError(f"unknown free parameter(s) {', '.join(unknown)}; known: {', '.join(names)}")
+        self.names = names
+        self.free = tuple(k for k in names if k in free)
+        self.chain_free = tuple(k for k in CHAIN if k in self.free)
+        if self.chain_free != CHAIN[:len(self.chain_free)]:
+            raise ValueError(f"the free azimuth terms must be a prefix of {', '.join(CHAIN)} (got "
+                             f"{', '.join(self.chain_free)})")
+        self.n = len(self.free)
+        self.index = {k: i for i, k in enumerate(self.free)}
+        self.i_chain = np.array([self.index[k] for k in self.chain_free], dtype=int)
+        self.nc = len(self.chain_free)
+        self.i_s = self.index.get("s0_deg")
+        self.axis_idx = [self.index[k] for k in ("xi1_deg", "xi2_deg") if k in self.index]
+        self.slit_idx = [self.index[k] for k in ("gamma_deg", "sigma_deg", "epsilon_deg") if k in self.index]
+        self.tol = np.array([RELINEARISE[k] for k in self.free])
+
+
+# ------------------------------------------------------------------ filter state
+@dataclass
+class State:
+    """Estimate at time ``t``: ``x`` over ``layout.free`` (azimuth terms about ``t``),
+    covariance ``P``, and every parameter (``chain`` all four terms about ``t``)."""
+
+    t: float
+    x: np.ndarray
+    P: np.ndarray
+    fixed: dict                 # non-chain parameters not in the state
+    chain: np.ndarray           # (4,) azimuth terms about t
+
+    def params(self, layout: Layout) -> dict:
+        """Every parameter with the azimuth terms about ``self.t``."""
+        p = dict(self.fixed)
+        for i, k in enumerate(layout.free):
+            p[k] = float(self.x[i])
+        for j, k in enumerate(CHAIN):
+            p[k] = float(self.chain[j])
+        return p
+
+
+def state_from_epoch(layout: Layout, params: Mapping, cov: np.ndarray, t: float) -> State:
+    """A state at time ``t`` from epoch-referred parameters and their covariance (over ``layout.free``)."""
+    chain0 = np.array([float(params.get(k, 0.0)) for k in CHAIN])
+    M = taylor_shift(4, t)
+    chain = M @ chain0
+    chain[0] %= 360.0
+    T = np.eye(layout.n)
+    if layout.nc:
+        T[np.ix_(layout.i_chain, layout.i_chain)] = M[:layout.nc, :layout.nc]
+    x = np.array([float(params[k]) for k in layout.free])
+    x[layout.i_chain] = chain[:layout.nc]
+    fixed = {k: float(params.get(k, FixedAxis.defaults.get(k, 0.0))) for k in layout.names
+             if k not in layout.free and k not in CHAIN}
+    P = T @ np.asarray(cov, dtype=float) @ T.T
+    return State(t=float(t), x=x, P=0.5 * (P + P.T), fixed=fixed, chain=chain)
+
+
+def epoch_estimate(layout: Layout, st: State) -> tuple[dict, np.ndarray]:
+    """Parameters and covariance referred back to t = 0 (s0 in [0, 360))."""
+    M = taylor_shift(4, -st.t)
+    chain0 = M @ st.chain
+    T = np.eye(layout.n)
+    if layout.nc:
+        T[np.ix_(layout.i_chain, layout.i_chain)] = M[:layout.nc, :layout.nc]
+    p = st.params(layout)
+    for j, k in enumerate(CHAIN):
+        p[k] = float(chain0[j])
+    p["s0_deg"] %= 360.0
+    P = T @ st.P @ T.T
+    return p, 0.5 * (P + P.T)
+
+
+def transition(layout: Layout, dt: float) -> np.ndarray:
+    """F over the state for a step ``dt`` (the chain block of the Taylor shift)."""
+    F = np.eye(layout.n)
+    if layout.nc:
+        F[np.ix_(layout.i_chain, layout.i_chain)] = taylor_shift(4, dt)[:layout.nc, :layout.nc]
+    return F
+
+
+def process_covariance(layout: Layout, noise: ProcessNoise, dt: float) -> np.ndarray:
+    Q = np.zeros((layout.n, layout.n))
+    dt = abs(dt)
+    qa = (noise.axis_arcsec_per_sqrt_h * ARCSEC_DEG) ** 2 / 3600.0   # deg^2 per s
+    qs = (noise.slit_arcsec_per_sqrt_h * ARCSEC_DEG) ** 2 / 3600.0
+    for i in layout.axis_idx:
+        Q[i, i] = qa * dt
+    for i in layout.slit_idx:
+        Q[i, i] = qs * dt
+    if noise.spin_accel_per_sqrt_s > 0 and layout.nc:
+        # white noise on the highest free term, integrated through the chain (continuous-time Taylor model)
+        q = noise.spin_accel_per_sqrt_s ** 2
+        m = layout.nc
+        idx = layout.i_chain
+        for a in range(m):
+            for b in range(m):
+                pa, pb = m - 1 - a, m - 1 - b      # powers of dt of each term's coupling
+                Q[idx[a], idx[b]] += q * dt ** (pa + pb + 1) / ((pa + pb + 1) * math.factorial(pa) * math.factorial(pb))
+    return Q
+
+
+def propagate(layout: Layout, st: State, t: float, noise: ProcessNoise) -> tuple[State, np.ndarray]:
+    """Prior at ``t``: the Taylor transition of the chain, random walks elsewhere. Returns (state, F)."""
+    dt = float(t) - st.t
+    chain = taylor_shift(4, dt) @ np.concatenate([st.x[layout.i_chain], st.chain[layout.nc:]])
+    chain[0] %= 360.0
+    F = transition(layout, dt)
+    x = st.x.copy()
+    x[layout.i_chain] = chain[:layout.nc]
+    P = F @ st.P @ F.T + process_covariance(layout, noise, dt)
+    return State(t=float(t), x=x, P=0.5 * (P + P.T), fixed=st.fixed, chain=chain), F
