@@ -19,11 +19,12 @@ from scipy.stats import chi2
 
 from spintrack.filters.estimation import batch
 from spintrack.filters.estimation.kalman import joseph_update, wrap180
-from spintrack.filters.scanner.gentime import Gentime
-from spintrack.filters.scanner.measurement import residual_jacobian
+from spintrack.filters.scanner.measurement import PARAM_ORDER, parameter_vector, residual_gradient
 from spintrack.filters.scanner.state import (CHAIN, FilterSettings, ProcessNoise, process_covariance, state_from_epoch,
                                              transition)
-from spintrack.filters.scanner.tracker import batch_initializer, track_tape
+from spintrack.filters.scanner.scan_engine import track_tape
+from spintrack.filters.scanner.sky import Sky
+from spintrack.filters.scanner.tracker import batch_initializer
 from spintrack.filters.io.simulation import simulation_to_tape, truth_document, write_json
 from spintrack.filters.io.config import load_config
 from spintrack.filters.estimation.consistency import consistency_block, mean_bounds95, whiteness
@@ -113,10 +114,13 @@ def test_truth_recovery_and_association(pass2):
 
 
 def test_joseph_keeps_covariance_pd_over_1e5_updates(pass2):
-    *_, runs = pass2
+    _, sim, tape, cfg, runs = pass2
     res = runs["ekf"]
-    tab = res.filter.table
     L = res.layout
+    # measurement rows: the batch solver's Jacobian of the pass's labelled transits at the estimate
+    obs = batch.observations_from_labels(tape, sim.source, sim.slit, cfg)
+    _, Jb, labels = batch.residuals_and_jacobian(obs, res.parameters, FREE)
+    Jrows = np.asarray(Jb)[:, [labels.index(k) for k in L.free]]
     rng = np.random.default_rng(5)
     st = state_from_epoch(L, res.parameters, res.covariance * 1e6, 0.0)
     P, x = st.P, st.x
@@ -127,7 +131,7 @@ def test_joseph_keeps_covariance_pd_over_1e5_updates(pass2):
     worst = np.inf
     for i in range(100_000):
         P = F @ P @ F.T + Q
-        H = -tab.J[rng.integers(tab.J.shape[0])]
+        H = Jrows[rng.integers(Jrows.shape[0])]
         S = float(H @ P @ H) + R
         x, P = joseph_update(x, P, H, 0.0, S, R)
         if i % 5000 == 0 or i == 99_999:
@@ -201,40 +205,36 @@ def test_stdin_stream_slow_writer_with_garbage(pass2, tmp_path):
     assert max(s["row"] for s in streamed) > 1100
 
 
-def test_gentime_kernel_and_periodic_extension_match_the_batch_model(pass2):
-    """The table kernel (scalar formulas of Chapter 3 I.A under jax) against the batch solver's kernel
-    (matrix model, jax autodiff) at the same rows, and a periodically extended table against
-    SlitScanner.predict_transits at the same linearisation state."""
+def test_scanner_measurement_matches_the_batch_model(pass2):
+    """The tracking engine's residual and gradient (the scalar formulas of Chapter 3 I.A in closed form,
+    :func:`spintrack.filters.scanner.measurement.residual_gradient`) against the batch solver's kernel (the matrix
+    model of :mod:`spintrack.models.frames`, jax autodiff) at the same rows: the pass's first updates, 0.1 ms off
+    their transits (a non-trivial residual), at the filter's final linearisation state."""
     from spintrack.models.attitude import FixedAxis
     from spintrack.models.jaxconfig import jnp
 
-    *_, runs = pass2
-    f = runs["ekf"].filter
-    tab = f.table
+    _, sim, tape, cfg, runs = pass2
+    res = runs["ekf"]
+    f = res.filter
     lin = f._lin_state()
     p = lin.params(f.layout)
-    rows = slice(0, 200)
-    tt = tab.t_pred[rows] - lin.t + 1e-4          # off the transit: r ~ 1e-4 s, a non-trivial residual
-    dirs = tab.directions[tab.source[rows]]
-    r, J = residual_jacobian(f.layout, p, lin.chain, tt, dirs, tab.slit[rows] - 1)
+    sky = Sky(tape.epoch, cfg, FixedAxis.spin_axis(p))
+    ups = list(res.updates)[:300]
+    sdot = f.spin_rate_deg_s
+    t_mid = {s_: float(np.min(tape.t[tape.set_id == s_])) + 12.5 * 360.0 / sdot for s_ in {u.set_id for u in ups}}
+    dirs = np.array([sky.directions(u.set_id, t_mid[u.set_id])[sky.names.index(u.source)] for u in ups])
+    slit = np.array([u.slit - 1 for u in ups], dtype=float)
+    tt = np.array([u.t for u in ups]) - lin.t + 1e-4
+    free_cols = tuple(PARAM_ORDER.index(k) for k in f.layout.free)
+    r, J = residual_gradient(list(parameter_vector(p, lin.chain)), tt, dirs, slit, columns=free_cols)
     _, fj = batch._kernels(FixedAxis, 1)
     n = tt.size
     shared = {k: jnp.asarray(float(v)) for k, v in p.items() if k not in CHAIN}
     chain = {k: jnp.asarray(np.full(n, float(lin.chain[j]))) for j, k in enumerate(CHAIN)}
-    rb, (js, jc) = fj(shared, chain, jnp.asarray(tt), jnp.asarray(dirs), jnp.asarray(tab.slit[rows] - 1),
+    rb, (js, jc) = fj(shared, chain, jnp.asarray(tt), jnp.asarray(dirs), jnp.asarray(slit.astype(np.int64)),
                       jnp.asarray(np.zeros(n)))
     Jb = np.column_stack([np.asarray(jc[k] if k in CHAIN else js[k]) for k in f.layout.free])
     dr = float(np.max(np.abs(r - np.asarray(rb))))
     dj = float(np.max(np.abs(J - Jb) / np.max(np.abs(Jb), axis=0)))
     assert dr < 1e-13, f"residual differs by {dr:.2e} s"
     assert dj < 1e-9, f"Jacobian differs by {dj:.2e} (relative to each column's scale)"
-    # periodic extension of the last spin period over the next 8 s, against a fresh prediction
-    t0 = tab.t_b - 0.5
-    base = Gentime(f.layout, lin, tab.directions, t0 - 8.0, t0, f.sensor, tab.set_id)
-    rows_p = base.rows_last_period(np.zeros(f.layout.n))
-    ext = Gentime(f.layout, lin, tab.directions, t0, t0 + 8.0, f.sensor, tab.set_id, periodic=rows_p)
-    ref = Gentime(f.layout, lin, tab.directions, t0, t0 + 8.0, f.sensor, tab.set_id)
-    assert ext.t_pred.size == ref.t_pred.size > 100, (ext.t_pred.size, ref.t_pred.size)
-    assert np.array_equal(ext.source * 4 + ext.slit, ref.source * 4 + ref.slit)
-    d = float(np.max(np.abs(ext.t_pred - ref.t_pred)))
-    assert d < 1e-9, f"periodic extension differs from predict_transits by {d:.2e} s"

@@ -5,27 +5,24 @@
     spintrack track TAPE --config CFG --filter ekf|ukf --out SOLUTION.json
                     [--stream] [--smooth] [--truth TRUTH.json] [--free a,b,c]
                     [--axis-noise ARCSEC_PER_SQRT_H] [--labels-from-truth]
-                    [--engine scan|per-pulse]
 
 ``TAPE`` may be ``-``: rows are read from standard input as they arrive
 (:func:`spintrack.filters.io.tape.iter_tape`); a line that does not parse is reported on
-standard error (file, line, reason) and skipped, tracking continues. With
-``--stream`` each state update is printed as one JSON line on standard
-output (time, tape line, source, slit, innovation, NIS, the current state
-and its 1-sigma). The final estimate is referred back to the tape epoch
+standard error (file, line, reason) and skipped, tracking continues. One engine serves both
+(:class:`spintrack.filters.scanner.scan_engine.ScanTracker`): a data set is tracked when it ends (a
+row of the next set, or the end of the input), so a file and the same rows from standard input give
+bit-identical solutions. With ``--stream`` each state update is printed as one JSON line on standard
+output when its data set has been tracked (time, tape line, source, slit, innovation, NIS, the
+posterior state at the update's time and its 1-sigma). The final estimate is referred back to the tape epoch
 (``s0_deg`` in [0, 360)) and written as ``spintrack-solution/1`` with the
 ``consistency`` block (:mod:`spintrack.filters.estimation.consistency`); ``--truth`` adds NEES
 against a simulation truth (and, with ``--labels-from-truth``, initialises
 from its labels instead of identification). Default free set: the
-configuration's ``[solve] free`` plus ``sddot_deg_s2``. A tape file (without
-``--stream``) runs through the batched whole-tape engine by default (``--engine scan``,
-:mod:`spintrack.filters.scanner.scan_engine`: the batch solution of the same pulses, the per-pulse filter's
-association decisions on > 99.5 % of the pulses); ``--engine per-pulse`` runs one pulse at a
-time, as ``--stream`` and ``-`` always do. The solution records the engine. Importing this
-module does not import jax.
+configuration's ``[solve] free`` plus ``sddot_deg_s2``. Importing this module does not import jax.
 """
 from __future__ import annotations
 
+import argparse
 import sys
 
 from spintrack.filters.cli.common import EXIT_OK, UsageError
@@ -52,11 +49,7 @@ def register(subparsers) -> None:
                    help="initial covariance = batch covariance of the first data set times this (default 100)")
     p.add_argument("--aem", help="also write a CCSDS AEM (KVN, SPIN) of the final estimate over the pass")
     p.add_argument("--aem-step", type=float, default=1.0, help="AEM sample step in seconds (default 1)")
-    p.add_argument("--engine", choices=("scan", "per-pulse"), default=None,
-                   help="'scan' (default for a tape file): the batched whole-tape engine (association and filter "
-                        "batched per data set; the batch solution of the same pulses, the per-pulse engine's "
-                        "decisions on > 99.5 %% of the pulses), or 'per-pulse' (one pulse at a time; the default, "
-                        "and the only engine, with --stream or '-')")
+    p.add_argument("--engine", choices=("scan",), default="scan", help=argparse.SUPPRESS)   # the one engine (was a choice)
     p.set_defaults(func=cmd_track)
 
 
@@ -86,9 +79,9 @@ def cmd_track(args) -> int:
     import numpy as np
 
     from spintrack.filters.estimation import batch
-    from spintrack.filters.scanner.results import result_of, truth_state_errors
+    from spintrack.filters.scanner.results import truth_state_errors
     from spintrack.filters.scanner.state import FilterSettings, Layout, ProcessNoise
-    from spintrack.filters.scanner.tracker import Tracker, batch_initializer
+    from spintrack.filters.scanner.tracker import batch_initializer
     from spintrack.filters.io.config import load_config
     from spintrack.filters.estimation.consistency import consistency_block
     from spintrack.models.errors import InputError
@@ -143,10 +136,7 @@ def cmd_track(args) -> int:
 
     out = sys.stdout
 
-    def on_update(up, f):
-        if not args.stream:
-            return
-        st = f.state
+    def on_update(up, st):
         line = {"t": up.t, "row": up.row, "set": up.set_id, "source": up.source, "slit": up.slit,
                 "innovation_us": up.innovation_s * 1e6, "nis": up.nis,
                 "state": {k: float(v) for k, v in zip(layout.free, st.x)},
@@ -158,31 +148,17 @@ def cmd_track(args) -> int:
         print(f"spintrack: track: {e['event']} at t={e['t']:.3f} s {e.get('how', e.get('reason', ''))}",
               file=sys.stderr, flush=True)
 
-    engine = args.engine
-    if engine is None:
-        engine = "per-pulse" if (args.stream or rows is not None) else "scan"
-    if engine == "scan" and (args.stream or rows is not None):
-        raise UsageError("--engine scan needs a tape file without --stream (it processes whole data sets)")
-    try:
-        if engine == "scan":
-            from spintrack.filters.scanner.scan_engine import track_tape_scan
+    from spintrack.filters.scanner.scan_engine import ScanTracker
 
-            res = track_tape_scan(tape, config, layout.free, settings, initializer=init, inflate=args.inflate,
-                                  smooth=args.smooth, rotation=rotation, on_event=on_event)
+    engine = ScanTracker(epoch, config, layout.free, settings, initializer=init, inflate=args.inflate,
+                         rotation=rotation, on_update=on_update if args.stream else None, on_event=on_event)
+    try:
+        if rows is None:
+            engine.push_rows(tape.set_id, tape.t, tape.kind, tape.width)
         else:
-            tr = Tracker(epoch, config, layout.free, settings, initializer=init, inflate=args.inflate,
-                         rotation=rotation, on_update=on_update, on_event=on_event)
-            if rows is None:
-                for i, (sid, t, kind, w) in enumerate(zip(tape.set_id.tolist(), tape.t.tolist(),
-                                                          tape.kind.tolist(), tape.width.tolist())):
-                    tr.push(sid, t, kind, w, i)
-            else:
-                i = 0
-                for row in rows:
-                    tr.push(row.set_id, row.t, row.kind, row.width, i)
-                    i += 1
-            tr.finish()
-            res = result_of(tr, smooth=args.smooth)
+            for i, row in enumerate(rows):
+                engine.push(row.set_id, row.t, row.kind, row.width, i)
+        res = engine.finish(smooth=args.smooth)
     except RuntimeError as exc:
         raise InputError(args.tape if args.tape != "-" else "<stdin>", None, str(exc)) from None
 
@@ -214,7 +190,7 @@ def cmd_track(args) -> int:
     doc["divergences"] = sum(1 for e in res.events if e["event"] == "divergence")
     doc["n_noise"] = res.n_noise
     doc["gentime_refreshes"] = res.n_refresh
-    doc["engine"] = engine
+    doc["engine"] = "scan"
     doc["process_noise"] = {"axis_arcsec_per_sqrt_h": noise.axis_arcsec_per_sqrt_h,
                             "slit_arcsec_per_sqrt_h": noise.slit_arcsec_per_sqrt_h}
     warnings = list(doc.get("warnings") or [])

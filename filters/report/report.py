@@ -135,15 +135,14 @@ def is_filter(doc) -> bool:
 
 def rerun_filter(doc, tape, config, truth=None, inflate=100.0):
     """Per-update NIS, innovations, S and (with a truth) NEES of a filter
-    solution, recomputed by running the engine that wrote it (the file's
-    ``engine``: :func:`spintrack.filters.scanner.scan_engine.track_tape_scan` for "scan", else
-    :class:`spintrack.filters.scanner.tracker.Tracker` pulse by pulse) with the settings in
+    solution, recomputed by running the tracking engine
+    (:func:`spintrack.filters.scanner.scan_engine.track_tape`) with the settings in
     the file (filter kind, free set, process noise; the initial-covariance
     inflation is not stored: ``inflate``, track's default)."""
     from spintrack.filters.estimation.consistency import nees
-    from spintrack.filters.scanner.results import result_of, truth_state_errors
+    from spintrack.filters.scanner.results import truth_state_errors
     from spintrack.filters.scanner.state import FilterSettings, Layout, ProcessNoise
-    from spintrack.filters.scanner.tracker import Tracker, batch_initializer
+    from spintrack.filters.scanner.tracker import batch_initializer
 
     kind = str(doc["method"]).split("+")[0]
     pn = doc.get("process_noise") or {}
@@ -158,19 +157,9 @@ def rerun_filter(doc, tape, config, truth=None, inflate=100.0):
 
         rotation = mean_of_date_rotation(time_from_utc(tape.epoch))
     init = batch_initializer(config, layout.free, rotation=rotation, frame=config.frame)
-    if doc.get("engine") == "scan":          # the engine that wrote the file (spintrack track's default)
-        from spintrack.filters.scanner.scan_engine import track_tape_scan
+    from spintrack.filters.scanner.scan_engine import track_tape
 
-        res = track_tape_scan(tape, config, layout.free, settings, initializer=init, inflate=inflate,
-                              rotation=rotation)
-    else:
-        tr = Tracker(tape.epoch, config, layout.free, settings, initializer=init, inflate=inflate,
-                     rotation=rotation)
-        for i, (sid, t, kind_, w) in enumerate(zip(tape.set_id.tolist(), tape.t.tolist(), tape.kind.tolist(),
-                                                   tape.width.tolist())):
-            tr.push(sid, t, kind_, w, i)
-        tr.finish()
-        res = result_of(tr, smooth=False)
+    res = track_tape(tape, config, layout.free, settings, initializer=init, inflate=inflate, rotation=rotation)
     out = {"t_s": np.array([u.t for u in res.updates]), "nis": np.array([u.nis for u in res.updates]),
            "innovation_us": np.array([u.innovation_s for u in res.updates]) * 1e6,
            "S_us2": np.array([u.S_s2 for u in res.updates]) * 1e12}

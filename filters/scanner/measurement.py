@@ -4,8 +4,8 @@ The residual of a pulse at ``t_obs`` is the batch solver's ``r = g / (dg/dt)`` (
 constraint ``g = n_j . (R(s(t)) H(xi1, xi2) S)`` from the pulse time; seed 001, Chapter 3 I.A), so the predicted
 transit time is ``t_obs - r``. :func:`transit_residual` is its scalar formula over the nine parameters of
 :data:`PARAM_ORDER` (numpy or jax.numpy); its gradient comes in closed form (:func:`residual_gradient`,
-:func:`linearise`: numpy, used by the batched engine) and from jax's forward-mode autodiff in one jitted call
-(:func:`residual_jacobian`: used by the per-pulse engine's GENTIME tables). Shared by both engines.
+:func:`linearise`: numpy; tests/test_scan_filter.py checks it against jax's forward-mode autodiff of the same
+function, and tests/test_sequential.py against the batch solver's kernel).
 """
 from __future__ import annotations
 
@@ -14,7 +14,7 @@ from typing import Mapping
 
 import numpy as np
 
-from spintrack.filters.scanner.state import CHAIN, Layout
+from spintrack.filters.scanner.state import CHAIN
 
 
 PARAM_ORDER = ("xi1_deg", "xi2_deg") + CHAIN + ("gamma_deg", "sigma_deg", "epsilon_deg")
@@ -130,41 +130,3 @@ def linearise(n, free_cols, qfix, x, tau, dirs, slit, source=None):
     for j, col in enumerate(free_cols):
         q[col] = x[..., j]
     return residual_gradient(q, tau, dirs, slit, free_cols, source)
-
-
-_TABLE_KERNEL = None
-
-
-def _table_kernel():
-    """jit of ``q -> (r, dr/dq)`` over rows (forward-mode jax autodiff of :func:`transit_residual`)."""
-    global _TABLE_KERNEL
-    if _TABLE_KERNEL is None:
-        from spintrack.models.jaxconfig import jax, jnp
-
-        def r(q, tau, dirs, slit):
-            return transit_residual(jnp, q, tau, dirs, slit)
-
-        def f(q, tau, dirs, slit):
-            return r(q, tau, dirs, slit), jax.jacfwd(r)(q, tau, dirs, slit)
-
-        _TABLE_KERNEL = jax.jit(f)
-    return _TABLE_KERNEL
-
-
-def residual_jacobian(layout: Layout, p: Mapping, chain: np.ndarray, tt: np.ndarray, dirs: np.ndarray,
-                      slit_index: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Residual ``r`` and ``J = dr/dp`` over the free parameters at rows ``tt`` (s, relative to the
-    chain's reference time): one call of the jitted jax kernel (:func:`_table_kernel`), padded to a
-    power-of-two bucket (minimum 256, so a pass compiles once or twice). Agrees with the batch
-    solver's kernel (:func:`spintrack.filters.estimation.batch._kernels`) to round-off (tests/test_sequential.py)."""
-    from spintrack.models.sensors.base import bucket_size, pad_rows
-
-    n = tt.shape[0]
-    if n == 0:
-        return np.zeros(0), np.zeros((0, layout.n))
-    size = bucket_size(n, 256)
-    q = parameter_vector(p, chain)
-    r, jac = _table_kernel()(q, pad_rows(np.asarray(tt, dtype=float), size), pad_rows(dirs, size),
-                             pad_rows(np.asarray(slit_index, dtype=float), size))
-    cols = [PARAM_ORDER.index(k) for k in layout.free]
-    return np.asarray(r)[:n], np.asarray(jac)[:n][:, cols]

@@ -132,8 +132,6 @@ def commit(f, out: dict, set_id: int, t_ref: float, src: np.ndarray, slit: np.nd
     if not isinstance(f.updates, LazyUpdates):
         f.updates = LazyUpdates(f.updates)
     f.updates.add(names, set_id, k_base, ts, rows, srcs, sls, ys, Ss, nis, out["nis_limit"])
-    f._used_t.extend(tpred[cids].tolist())
-    f._used_code.extend((src[cids] * 4 + slit[cids]).tolist())
     f.xr = np.array(out["x_post"][-1])
     f.Pr = np.array(out["P_post"][-1])
     f.t = float(out["t"][-1])

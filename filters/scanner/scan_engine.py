@@ -1,17 +1,17 @@
-"""The batched whole-tape engine for the sequential EKF and UKF (issue 5, speed).
+"""The star scanner's tracking engine: the sequential EKF and UKF over a tape or a live stream.
 
-The same filter as the per-pulse :class:`~spintrack.filters.scanner.filter.Filter` (state, process noise, gate,
-association score and tests, look-ahead, Joseph update, filterpy's sigma points), run over a whole tape one data
-set at a time: acquisition and divergence through the per-pulse :class:`~spintrack.filters.scanner.tracker.Tracker`;
-the sky directions of every set at once (:func:`~spintrack.filters.scanner.sky.set_directions`); per set the
-candidate transits (:mod:`~spintrack.filters.scanner.candidates`), then association rounds on a
-:class:`~spintrack.filters.scanner.set_pass.SetPass` (every pulse decided under its prior, the Kalman recursion over
-the associations in one jitted scan) until at most :data:`ONE_PASS_SETTLED` of the decisions change, with the
-exact fixed point of the per-pulse filter as the fallback; the tracker's divergence tests vectorised over the
-set. The outputs land in an ordinary filter (:mod:`~spintrack.filters.scanner.records`). Not bit-identical to the
-per-pulse engine: the decisions agree on > 99.5 % of the pulses. Settings it does not implement fall back to the
-per-pulse engine (:func:`scan_supported`). docs/sequential.md, "The batched engine", has the derivation and
-docs/performance.md the time budget.
+:class:`ScanTracker` takes rows as they arrive and tracks each data set when it ends: acquisition (identification
+and a batch solve, :func:`~spintrack.filters.scanner.tracker.batch_initializer`); the tracked sources' directions
+(:func:`~spintrack.filters.scanner.sky.set_directions`); the candidate transits
+(:mod:`~spintrack.filters.scanner.candidates`); association rounds on a
+:class:`~spintrack.filters.scanner.set_pass.SetPass` (every pulse decided under its prior -- gate, window, score with
+the detection prior and the pulse width, clutter and rare-source tests, the best pulse of a transit's gate -- and
+the Kalman recursion over the associations in one jitted scan) until at most :data:`ONE_PASS_SETTLED` of the
+decisions change, with the exact fixed point of the per-pulse rules (:meth:`ScanTracker._fixed_point`) when they do
+not settle; the divergence tests vectorised over the set, and re-acquisition after a divergence. The outputs land in
+a :class:`~spintrack.filters.scanner.filter.Filter` (:mod:`~spintrack.filters.scanner.records`). A tape file
+(:func:`track_tape`) and the same rows from a stream give bit-identical results. docs/sequential.md, "The tracking
+engine", has the derivation and docs/performance.md the time budget.
 """
 from __future__ import annotations
 
@@ -27,64 +27,147 @@ from spintrack.filters.scanner.results import TrackResult, result_of
 from spintrack.filters.scanner.set_pass import SetPass
 from spintrack.filters.scanner.sky import set_directions
 from spintrack.filters.scanner.state import FilterSettings
-from spintrack.filters.scanner.tracker import RATE_WINDOW_S, Tracker, batch_initializer, track_tape
+from spintrack.filters.scanner.tracker import RATE_WINDOW_S, Tracker, batch_initializer
 
 MAX_ITERATIONS = 8        # fixed-point iterations per data set (associations and linearisation)
 ONE_PASS_ROUNDS = 4       # association rounds under the actual priors before the exact fixed point takes over
 ONE_PASS_SETTLED = 0.002  # a set is settled when at most this fraction of its decisions still change
 
 
-class _Run:
-    """The scan engine over one tape: acquisition and divergence through a :class:`Tracker`."""
+class ScanTracker:
+    """The star scanner's tracking engine: rows in as they arrive, a data set processed when it ends.
 
-    def __init__(self, tape, tracker: Tracker):
-        self.tape = tape
-        self.tr = tracker
-        self.t = np.asarray(tape.t, dtype=float)
-        self.sid = np.asarray(tape.set_id, dtype=np.int64)
-        self.is_pulse = np.asarray(tape.kind) == "pulse"
-        n = self.t.size
-        # contiguous runs of one data set
-        brk = np.flatnonzero(np.diff(self.sid) != 0) + 1
-        self.run_start = np.concatenate([[0], brk]).astype(int)
-        self.run_end = np.concatenate([brk, [n]]).astype(int)
-        self.dirs = None
+    :meth:`push` (one row) and :meth:`push_rows` (arrays of rows) buffer the rows of the current data set; a row of
+    another set (or :meth:`finish`) ends it, and the set is tracked as a whole: acquisition by identification +
+    batch solve when no filter runs (``initializer``, or ``initial=(params, cov[, sources[, counts]])`` at the
+    first row), candidate transits, association rounds and the Kalman recursion, divergence tests; after a
+    divergence the rest of the set is acquired again. Nothing depends on how the rows were handed in (the sky
+    directions come from a fixed grid, each set's from its own time), so a tape pushed row by row from a stream
+    and the same tape pushed whole give bit-identical results. ``on_update(update, state)`` is called for each
+    update with the posterior :class:`~spintrack.filters.scanner.state.State` at the update's time, when its set
+    has been processed. :meth:`finish` returns the :class:`~spintrack.filters.scanner.results.TrackResult`."""
+
+    def __init__(self, epoch: str, config, free: Sequence[str], settings: FilterSettings | None = None,
+                 initializer=None, initial=None, inflate: float = 100.0, rotation=None, on_update=None,
+                 on_event=None):
+        settings = settings or FilterSettings(sigma_us=config.sensor.transit_sigma_us)
+        if initializer is None and initial is None:
+            initializer = batch_initializer(config, free, rotation=rotation, frame=config.frame)
+        self.tr = Tracker(epoch, config, free, settings, initializer=initializer, initial=initial, inflate=inflate,
+                          rotation=rotation, on_event=on_event)
+        self.epoch = epoch
+        self.on_update = on_update
+        self.initial = initial
         self.reach_guess = None             # the last set's largest candidate reach (SetPass)
+        self._dirs: dict = {}               # per set, for the current segment's tracked sources
+        self._nodes: dict = {}              # the sky grid's nodes for them
+        self._set = None                    # the buffered set: its id and rows
+        self._rows: list = []
+        self._done = False
 
-    def run_of(self, i):
-        j = int(np.searchsorted(self.run_start, i, side="right")) - 1
-        return int(self.run_start[j]), int(self.run_end[j])
+    # ------------------------------------------------------------------ input
+    def push(self, set_id: int, t: float, kind: str, width: float = float("nan"), row: int = -1) -> None:
+        """One tape row (rows in time order within a set)."""
+        set_id = int(set_id)
+        if self._set is not None and set_id != self._set:
+            self._end_set()
+        self._set = set_id
+        self._rows.append((float(t), kind, float(width), int(row)))
+        self._count(set_id, float(t), kind)
+
+    def push_rows(self, set_id, t, kind, width, rows=None) -> None:
+        """Rows as arrays (a whole tape, or what a stream has delivered): the same as :meth:`push` row by row."""
+        set_id = np.asarray(set_id, dtype=np.int64)
+        t = np.asarray(t, dtype=float)
+        kind = np.asarray(kind)
+        width = np.asarray(width, dtype=float)
+        rows = np.arange(t.size) if rows is None else np.asarray(rows, dtype=np.int64)
+        if t.size == 0:
+            return
+        brk = np.flatnonzero(np.diff(set_id) != 0) + 1
+        for a, b in zip(np.concatenate([[0], brk]).tolist(), np.concatenate([brk, [t.size]]).tolist()):
+            sid = int(set_id[a])
+            if self._set is not None and sid != self._set:
+                self._end_set()
+            self._set = sid
+            self._rows.extend(zip(t[a:b].tolist(), kind[a:b].tolist(), width[a:b].tolist(), rows[a:b].tolist()))
+            tr = self.tr
+            k = kind[a:b]
+            tr.n_rows += b - a
+            tr.n_pulses += int(np.count_nonzero(k == "pulse"))
+            tr.n_sun += int(np.count_nonzero(k == "sun"))
+            tr.first_t.setdefault(sid, float(t[a]))
+
+    def _count(self, set_id, t, kind):
+        tr = self.tr
+        tr.n_rows += 1
+        tr.n_pulses += kind == "pulse"
+        tr.n_sun += kind == "sun"
+        tr.first_t.setdefault(set_id, t)
+
+    def finish(self, smooth: bool = False) -> TrackResult:
+        """Track the last set and return the result (``smooth``: with the RTS smoother over the pass)."""
+        if not self._done:
+            self._end_set()
+            for seg in self.tr.segments:
+                seg.filter._history_builder = history_from_parts   # converted when the history is first read
+            self._done = True
+        return result_of(self.tr, smooth)
+
+    # ------------------------------------------------------------------ one data set
+    def _end_set(self) -> None:
+        rows, set_id = self._rows, self._set
+        self._rows, self._set = [], None
+        if not rows:
+            return
+        t, kind, width, row = (np.array(c) for c in zip(*rows))
+        self.t, self.kind, self.width, self.row = t.astype(float), kind, width.astype(float), row.astype(np.int64)
+        self.is_pulse = kind == "pulse"
+        self.set_id = int(set_id)
+        tr = self.tr
+        pos, n = 0, t.size
+        while pos < n:
+            if tr.filter is None:
+                if self.initial is not None and not tr.segments:
+                    tr._start(self.initial[0], np.asarray(self.initial[1]), float(t[pos]), "a-priori")
+                    self._new_segment()
+                elif not self.acquire(pos, n):
+                    return
+            cut = self.track(pos, n)
+            pos = n if cut is None else cut + 1
+
+    def _new_segment(self) -> None:
+        self._dirs, self._nodes = {}, {}
 
     def acquire(self, a: int, b: int) -> bool:
-        """The tracker's acquisition on rows ``[a, b)`` (identification + batch), without its replay."""
+        """The tracker's acquisition on the set's rows ``[a, b)`` (identification + batch)."""
         from spintrack.filters.io.tape import Tape
 
-        tr, tape = self.tr, self.tape
-        rows = np.arange(a, b)
-        if rows.size == 0:
+        tr = self.tr
+        if b <= a:
             return False
-        sub = Tape(epoch=tape.epoch, metadata={"format": "spintrack-tape/1", "epoch": tape.epoch},
-                   set_id=self.sid[rows].tolist(), t=self.t[rows].tolist(), kind=np.asarray(tape.kind)[rows].tolist(),
-                   width=np.asarray(tape.width, dtype=float)[rows].tolist(), amplitude=np.full(rows.size, np.nan))
-        result, info = (tr.initializer(sub, rows) if tr.initializer else (None, {"status": "no initializer"}))
+        sl = slice(a, b)
+        sub = Tape(epoch=self.epoch, metadata={"format": "spintrack-tape/1", "epoch": self.epoch},
+                   set_id=[self.set_id] * (b - a), t=self.t[sl].tolist(), kind=self.kind[sl].tolist(),
+                   width=self.width[sl].tolist(), amplitude=np.full(b - a, np.nan))
+        result, info = (tr.initializer(sub, self.row[sl]) if tr.initializer else (None, {"status": "no initializer"}))
         if result is None:
-            tr._event(event="acquisition failed", t=float(self.t[a]), set=int(self.sid[a]),
-                      reason=info.get("status", "?"))
+            tr._event(event="acquisition failed", t=float(self.t[a]), set=self.set_id, reason=info.get("status", "?"))
             return False
         params, cov = result
-        tr._start(params, cov, float(self.t[a]),
-                  f"identification + batch of set {int(self.sid[a])} ({info.get('status')})",
+        tr._start(params, cov, float(self.t[a]), f"identification + batch of set {self.set_id} ({info.get('status')})",
                   info.get("sources"), info.get("counts"))
-        self.dirs = None
+        self._new_segment()
         return True
 
-    def directions(self, set_id):
-        if self.dirs is None:
+    def directions(self, set_id: int) -> np.ndarray:
+        """The tracked sources' directions at the set's nominal time (its first row plus half of 25 scans at the
+        spin rate of the estimate when the set starts)."""
+        if set_id not in self._dirs:
             f = self.tr.filter
-            sdot = f.spin_rate_deg_s
-            times = {int(s): self.tr.first_t[int(s)] + 12.5 * 360.0 / sdot for s in np.unique(self.sid)}
-            self.dirs = set_directions(self.tr.sky, self.tr.segments[-1].keep, times)
-        return self.dirs[int(set_id)]
+            t_mid = self.tr.first_t[set_id] + 12.5 * 360.0 / f.spin_rate_deg_s
+            self._dirs.update(set_directions(self.tr.sky, self.tr.segments[-1].keep, {set_id: t_mid}, self._nodes))
+        return self._dirs[set_id]
 
     # ------------------------------------------------------------------
     def track(self, a: int, b: int) -> int | None:
@@ -97,7 +180,7 @@ class _Run:
             return None
         tp_all = self.t[idx]
         N = idx.size
-        set_id = int(self.sid[a])
+        set_id = self.set_id
         if f._t_first is None:
             f._t_first = float(tp_all[0])
         f._rereference(float(tp_all[0]))
@@ -106,7 +189,7 @@ class _Run:
         p = lin.params(L)
         dirs = self.directions(set_id)
         tpred, src, slit, cand = set_candidates(tr.sensor, p, lin.chain, dirs, t_ref, tp_all, f.log_prior,
-                                                np.asarray(self.tape.width, dtype=float)[idx])
+                                                self.width[idx])
         f.n_refresh += 1
         free_cols = tuple(PARAM_ORDER.index(k) for k in L.free)
         parts, win_all, first_clutter_all, ncl, wstat, wnoise = self._set_passes(
@@ -114,7 +197,7 @@ class _Run:
         cat = lambda k: parts[0][k] if len(parts) == 1 else np.concatenate([q_[k] for q_ in parts])  # noqa: E731
         idx_w = cat("idx")
         kbw = cat("kb")
-        out = {"t": tp_all[idx_w], "row": idx[idx_w], "cid": cand["cid"][idx_w, kbw], "y": cat("y"), "S": cat("S"),
+        out = {"t": tp_all[idx_w], "row": self.row[idx[idx_w]], "cid": cand["cid"][idx_w, kbw], "y": cat("y"), "S": cat("S"),
                "nis_limit": cat("nis_limit"), "x_prior": cat("x_prior"), "P_prior": cat("P_prior"),
                "x_post": cat("x_post"), "P_post": cat("P_post")}
         step_of = idx_w                                  # the pulse of each update
@@ -331,11 +414,12 @@ class _Run:
         return res, win, kb, first_clutter, settled, p_stable
 
     def _commit(self, f, out, set_id, t_ref, src, slit, tpred):
-        """The updates into the filter (:func:`~spintrack.filters.scanner.records.commit`), then ``on_update``."""
+        """The updates into the filter (:func:`~spintrack.filters.scanner.records.commit`), then ``on_update`` with
+        each update's posterior state at its time."""
         m = commit(f, out, set_id, t_ref, src, slit, tpred)
-        if m and self.tr.on_update is not None:
-            for u in f.updates[-m:]:
-                self.tr.on_update(u, f)
+        if m and self.on_update is not None:
+            for u, t, x, P in zip(f.updates[-m:], out["t"].tolist(), out["x_post"], out["P_post"]):
+                self.on_update(u, f._state_at(t, np.asarray(x), np.asarray(P), t_ref, f.tail))
 
     def _divergence(self, f, step_of, out, tp_all, tpred, N):
         """The first pulse (step) at which the tracker's divergence tests fire, or (None, None)."""
@@ -504,45 +588,11 @@ def _merge_widths(stats: np.ndarray, groups: np.ndarray, log_widths: np.ndarray)
     stats[has] = new[has]
 
 
-def scan_supported(settings: FilterSettings) -> bool:
-    """Whether the batched engine implements these settings (else :func:`track_tape_scan` falls back to
-    the per-pulse engine): look-ahead association, no spin-acceleration process noise."""
-    return settings.lookahead and settings.process.spin_accel_per_sqrt_s == 0.0
-
-
-def track_tape_scan(tape, config, free: Sequence[str], settings: FilterSettings | None = None,
-                    initializer=None, initial=None, inflate: float = 100.0, smooth: bool = False, rotation=None,
-                    on_update=None, on_event=None) -> TrackResult:
-    """:func:`spintrack.filters.scanner.tracker.track_tape` with the compiled whole-tape engine (docs/sequential.md,
-    "The batched engine"). ``on_update(Update, Filter)`` is called after each data set for its updates (the
-    filter then holds the set's last state)."""
-    settings = settings or FilterSettings(sigma_us=config.sensor.transit_sigma_us)
-    if not scan_supported(settings):
-        return track_tape(tape, config, free, settings, initializer=initializer, initial=initial,
-                          inflate=inflate, smooth=smooth, rotation=rotation, on_update=on_update)
-    if initializer is None and initial is None:
-        initializer = batch_initializer(config, free, rotation=rotation, frame=config.frame)
-    tr = Tracker(tape.epoch, config, free, settings, initializer=initializer, initial=initial, inflate=inflate,
-                 rotation=rotation, on_update=on_update, on_event=on_event)
-    run = _Run(tape, tr)
-    kinds = np.asarray(tape.kind)
-    tr.n_rows = int(kinds.size)
-    tr.n_pulses = int(np.sum(kinds == "pulse"))
-    tr.n_sun = int(np.sum(kinds == "sun"))
-    for s, t in zip(run.sid[run.run_start].tolist(), run.t[run.run_start].tolist()):
-        tr.first_t.setdefault(int(s), float(t))
-    pos = 0
-    n = run.t.size
-    while pos < n:
-        a, b = run.run_of(pos)
-        if tr.filter is None:
-            if initial is not None and not tr.segments:
-                tr._start(initial[0], np.asarray(initial[1]), float(run.t[pos]), "a-priori")
-            elif not run.acquire(pos, b):
-                pos = b
-                continue
-        cut = run.track(pos, b)
-        pos = b if cut is None else cut + 1
-    for seg in tr.segments:
-        seg.filter._history_builder = history_from_parts   # converted when the history is first read
-    return result_of(tr, smooth)
+def track_tape(tape, config, free: Sequence[str], settings: FilterSettings | None = None, initializer=None,
+               initial=None, inflate: float = 100.0, smooth: bool = False, rotation=None, on_update=None,
+               on_event=None) -> TrackResult:
+    """Track a whole :class:`~spintrack.filters.io.tape.Tape` (:class:`ScanTracker`, the rows pushed at once)."""
+    engine = ScanTracker(tape.epoch, config, free, settings, initializer=initializer, initial=initial,
+                         inflate=inflate, rotation=rotation, on_update=on_update, on_event=on_event)
+    engine.push_rows(tape.set_id, tape.t, tape.kind, tape.width)
+    return engine.finish(smooth)

@@ -3,17 +3,15 @@
 :class:`Sky` selects the catalogue stars in a band around the scanner's field and the planets, and
 computes their apparent directions at a data set's nominal time as the batch solver does (proper motion,
 aberration from the geostationary spacecraft, planets with light time and parallax), one set at a time (the
-per-pulse engine). :func:`set_directions` gives the same directions for every set of a tape at once (the
-batched engine): the stars at a few nodes, interpolated, within 5e-4 arcsec (docs/sequential.md, "Sky").
+reference). :func:`set_directions` gives the tracking engine the same directions: the stars interpolated between
+the nodes of a fixed grid, within 5e-4 arcsec (docs/sequential.md, "Sky").
 """
 from __future__ import annotations
 
-import math
 
 import numpy as np
 
-NODE_S = 600.0            # sky directions: interpolation nodes at most this far apart
-ONE_NODE_S = 120.0        # sky directions: sets spanning at most this share one node at mid-span
+NODE_S = 600.0            # sky directions: interpolation nodes this far apart, from the tape epoch
 
 
 class Sky:
@@ -69,40 +67,48 @@ class Sky:
         return d
 
 
-def set_directions(sky: Sky, keep: np.ndarray, set_times: dict) -> dict:
-    """``{set_id: (len(keep), 3)}`` apparent directions (S1, rotated like :meth:`Sky.directions`) of
-    the tracked sources at each set's nominal time, from nodes at most :data:`NODE_S` apart
-    (linear interpolation, renormalised; error below 5e-4 arcsec, docs/sequential.md), or from one node at
-    mid-span when the sets span at most :data:`ONE_NODE_S` (error below 0.009 arcsec)."""
+def set_directions(sky: Sky, keep: np.ndarray, set_times: dict, node_cache: dict | None = None) -> dict:
+    """``{set_id: (len(keep), 3)}`` apparent directions (S1, rotated like :meth:`Sky.directions`) of the
+    tracked sources ``keep`` at each set's nominal time. Stars: interpolated linearly (renormalised) between the
+    nodes of a fixed grid, every :data:`NODE_S` seconds from the tape epoch, within 5e-4 arcsec
+    (docs/sequential.md, "Sky"); the grid does not depend on which sets are asked for, so a set's directions are
+    the same whether it comes alone (a stream) or with the whole tape. ``node_cache`` (a dict kept by the caller
+    for one ``keep``) holds the nodes already computed. Planets at each set's own time."""
     from skyfield.api import Star
 
     from spintrack.models import ephemeris as eph
     from spintrack.models.timescales import time_from_utc
 
     keep = np.asarray(keep, dtype=int)
+    cache = {} if node_cache is None else node_cache
     sids = sorted(set_times)
     times = np.array([float(set_times[s]) for s in sids])
-    lo, hi = float(times.min()), float(times.max())
-    n_nodes = 1 if hi - lo <= ONE_NODE_S else int(math.ceil((hi - lo) / NODE_S)) + 1
-    nodes = np.linspace(lo, hi, n_nodes) if n_nodes > 1 else np.array([0.5 * (lo + hi)])
+    lower = np.floor(times / NODE_S).astype(np.int64)
     n_star = len(sky.star_names)
     star_idx = keep[keep < n_star]
     planet_idx = keep[keep >= n_star] - n_star
     sc = sky.config.spacecraft
-    tm = time_from_utc(sky.epoch, nodes)
-    pos, vel = eph.spacecraft_geostationary(tm, sc.longitude_deg, sc.latitude_deg)
-    out_nodes = np.zeros((n_nodes, keep.size, 3))
     col = {int(k): j for j, k in enumerate(keep)}
-    if star_idx.size:
-        st = sky.sky
-        sub = Star(ra_hours=np.atleast_1d(st.ra.hours)[star_idx], dec_degrees=np.atleast_1d(st.dec.degrees)[star_idx],
-                   ra_mas_per_year=np.atleast_1d(st.ra_mas_per_year)[star_idx],
-                   dec_mas_per_year=np.atleast_1d(st.dec_mas_per_year)[star_idx],
-                   parallax_mas=np.atleast_1d(st.parallax_mas)[star_idx], epoch=st.epoch)
+    need = sorted({int(k) for k in np.concatenate([lower, lower + 1])} - set(cache))
+    if need:
+        nodes = np.array(need, dtype=float) * NODE_S
+        tm = time_from_utc(sky.epoch, nodes)
+        pos, vel = eph.spacecraft_geostationary(tm, sc.longitude_deg, sc.latitude_deg)
+        sub = None
+        if star_idx.size:
+            st = sky.sky
+            sub = Star(ra_hours=np.atleast_1d(st.ra.hours)[star_idx],
+                       dec_degrees=np.atleast_1d(st.dec.degrees)[star_idx],
+                       ra_mas_per_year=np.atleast_1d(st.ra_mas_per_year)[star_idx],
+                       dec_mas_per_year=np.atleast_1d(st.dec_mas_per_year)[star_idx],
+                       parallax_mas=np.atleast_1d(st.parallax_mas)[star_idx], epoch=st.epoch)
         cols = [col[int(k)] for k in star_idx]
-        for i in range(n_nodes):
-            d = np.atleast_2d(eph.apparent_star_directions(sub, time_from_utc(sky.epoch, nodes[i]), pos[i], vel[i]))
-            out_nodes[i, cols] = d
+        for i, k in enumerate(need):
+            d = np.zeros((keep.size, 3))
+            if sub is not None:
+                d[cols] = np.atleast_2d(eph.apparent_star_directions(sub, time_from_utc(sky.epoch, nodes[i]),
+                                                                     pos[i], vel[i]))
+            cache[k] = d
     # planets at each set's time itself (their parallax from the spacecraft turns once a day: ~1 arcsec a minute)
     planet_dirs = np.zeros((times.size, keep.size, 3))
     if planet_idx.size:
@@ -116,13 +122,10 @@ def set_directions(sky: Sky, keep: np.ndarray, set_times: dict) -> dict:
     rot = None if sky.rotation is None else np.asarray(sky.rotation, dtype=float)
     out = {}
     for i, (s, t) in enumerate(zip(sids, times)):
-        if n_nodes == 1:
-            d = out_nodes[0].copy()
-        else:
-            j = min(int(np.searchsorted(nodes, t, side="right")) - 1, n_nodes - 2)
-            w = (t - nodes[j]) / (nodes[j + 1] - nodes[j])
-            d = (1.0 - w) * out_nodes[j] + w * out_nodes[j + 1]
-            d[~is_planet] /= np.linalg.norm(d[~is_planet], axis=1, keepdims=True)
+        k = int(lower[i])
+        w = (t - k * NODE_S) / NODE_S
+        d = (1.0 - w) * cache[k] + w * cache[k + 1]
+        d[~is_planet] /= np.linalg.norm(d[~is_planet], axis=1, keepdims=True)
         d[is_planet] = planet_dirs[i, is_planet]
         out[s] = d if rot is None else d @ rot.T
     return out

@@ -43,17 +43,15 @@ class ProcessNoise:
     """Random-walk process noise in physical units.
 
     ``axis_arcsec_per_sqrt_h``: xi1, xi2 (default: the report's drift,
-    32.4 arcsec/sqrt(h)); ``slit_arcsec_per_sqrt_h``: Gamma, sigma, epsilon;
-    ``spin_accel_deg_s2_per_sqrt_s``: white noise on the highest free azimuth
-    term (units of that term per sqrt(s), the term's own units)."""
+    32.4 arcsec/sqrt(h)); ``slit_arcsec_per_sqrt_h``: Gamma, sigma, epsilon. The azimuth terms have none:
+    the cubic azimuth is the model over a data set (Chapter 3 I.A), and a set's terms are re-estimated."""
 
     axis_arcsec_per_sqrt_h: float = DRIFT_ARCSEC_PER_SQRT_H
     slit_arcsec_per_sqrt_h: float = 0.0
-    spin_accel_per_sqrt_s: float = 0.0
 
     @classmethod
     def none(cls) -> "ProcessNoise":
-        return cls(0.0, 0.0, 0.0)
+        return cls(0.0, 0.0)
 
 
 @dataclass(frozen=True)
@@ -67,7 +65,6 @@ class FilterSettings:
     divergence_probability: float = 1e-6   # two-sided tail of the windowed NIS bound that declares divergence
     starve_scans: float = 3.0              # no association over this many spin periods while transits passed
     clutter_test: bool = True              # the best candidate must beat the measured clutter density
-    lookahead: bool = True                 # hold an association until its gate closes (best pulse wins)
     width_test: bool = True                # pulse width joins the likelihood (learned per source/slit and for clutter)
     min_source_posterior: float = 0.95     # a (source, slit) is used only while a pulse in its gate is its own
                                            # with at least this probability (its P_D against the clutter rate)
@@ -165,6 +162,7 @@ def transition(layout: Layout, dt: float) -> np.ndarray:
 
 
 def process_covariance(layout: Layout, noise: ProcessNoise, dt: float) -> np.ndarray:
+    """Q over ``dt``: the axis and slit random walks on the diagonal (deg^2)."""
     Q = np.zeros((layout.n, layout.n))
     dt = abs(dt)
     qa = (noise.axis_arcsec_per_sqrt_h * ARCSEC_DEG) ** 2 / 3600.0   # deg^2 per s
@@ -173,25 +171,4 @@ def process_covariance(layout: Layout, noise: ProcessNoise, dt: float) -> np.nda
         Q[i, i] = qa * dt
     for i in layout.slit_idx:
         Q[i, i] = qs * dt
-    if noise.spin_accel_per_sqrt_s > 0 and layout.nc:
-        # white noise on the highest free term, integrated through the chain (continuous-time Taylor model)
-        q = noise.spin_accel_per_sqrt_s ** 2
-        m = layout.nc
-        idx = layout.i_chain
-        for a in range(m):
-            for b in range(m):
-                pa, pb = m - 1 - a, m - 1 - b      # powers of dt of each term's coupling
-                Q[idx[a], idx[b]] += q * dt ** (pa + pb + 1) / ((pa + pb + 1) * math.factorial(pa) * math.factorial(pb))
     return Q
-
-
-def propagate(layout: Layout, st: State, t: float, noise: ProcessNoise) -> tuple[State, np.ndarray]:
-    """Prior at ``t``: the Taylor transition of the chain, random walks elsewhere. Returns (state, F)."""
-    dt = float(t) - st.t
-    chain = taylor_shift(4, dt) @ np.concatenate([st.x[layout.i_chain], st.chain[layout.nc:]])
-    chain[0] %= 360.0
-    F = transition(layout, dt)
-    x = st.x.copy()
-    x[layout.i_chain] = chain[:layout.nc]
-    P = F @ st.P @ F.T + process_covariance(layout, noise, dt)
-    return State(t=float(t), x=x, P=0.5 * (P + P.T), fixed=st.fixed, chain=chain), F

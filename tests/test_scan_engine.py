@@ -1,11 +1,10 @@
-"""The batched whole-tape engine (spintrack.filters.scanner.scan_engine) against the per-pulse filter (issue 5, speed).
+"""The tracking engine (spintrack.filters.scanner.scan_engine): one engine for a tape file and a live stream.
 
-References: the per-pulse EKF/UKF (spintrack.filters.scanner.filter, .tracker) on the same seeded ats3-day269 pass (the
-engine must take the same association decisions on > 99.5 % of the pulses, the issue's requirement, and
-land within a small fraction of a sigma of its estimates), the batch solver on the same associated pulses,
-the truth labels of the simulation (noise pulses among the updates against the Poisson bound of noise
-falling inside the gates), numpy/LAPACK for the vectorised linear algebra and the jax implementation of
-the crossing azimuths.
+References: the batch solver on the same associated pulses (a filter with a diffuse prior and no process noise
+reaches the batch optimum), the truth labels of the seeded simulation (noise pulses among the updates against
+the Poisson bound of noise falling inside the gates), the engine's own result on the whole tape (a stream of the
+same rows, in any chunks, must give it bit for bit), numpy/LAPACK for the vectorised linear algebra, jax's
+autodiff for the closed-form gradient and the jax frames for the crossing azimuths.
 """
 import dataclasses
 
@@ -18,10 +17,10 @@ from spintrack.filters.estimation.kalman import wrap180
 from spintrack.filters.scanner import scan_engine
 from spintrack.filters.scanner.kalman_kernel import cholesky_lower, inv_spd
 from spintrack.filters.scanner.measurement import residual_gradient, transit_residual
-from spintrack.filters.scanner.scan_engine import _first_at_least, track_tape_scan
+from spintrack.filters.scanner.scan_engine import ScanTracker, _first_at_least, track_tape
 from spintrack.filters.scanner.sky import Sky, set_directions
 from spintrack.filters.scanner.state import FilterSettings, ProcessNoise
-from spintrack.filters.scanner.tracker import batch_initializer, track_tape
+from spintrack.filters.scanner.tracker import batch_initializer
 from spintrack.filters.io.simulation import simulation_to_tape
 from spintrack.filters.io.config import load_config
 from spintrack.filters.io.scenarios import load_scenario
@@ -49,38 +48,60 @@ def _d(k, a, b):
 @pytest.fixture(scope="module")
 def runs():
     """Seeded 2-set pass, labels + batch acquisition, diffuse prior (1e4 x the first set's covariance):
-    both engines, EKF and UKF."""
+    EKF and UKF."""
     sim, tape, cfg, init = _sim(2691)
     out = {}
     for kind in ("ekf", "ukf"):
         st = FilterSettings(kind=kind, process=ProcessNoise.none())
-        out[kind] = (track_tape(tape, cfg, FREE, st, initializer=init, inflate=1e4),
-                     track_tape_scan(tape, cfg, FREE, st, initializer=init, inflate=1e4, smooth=True))
+        out[kind] = track_tape(tape, cfg, FREE, st, initializer=init, inflate=1e4, smooth=True)
     return sim, tape, cfg, out
 
 
-def test_same_estimates_and_associations_as_per_pulse(runs):
-    _, tape, _, out = runs
-    for kind, (ref, res) in out.items():
-        rows_ref = [u.row for u in ref.updates]
-        rows = [u.row for u in res.updates]
-        differ = len(set(rows_ref) ^ set(rows))
-        assert differ <= 0.005 * len(tape), f"{kind}: {differ} association decisions differ of {len(tape)} pulses"
-        sig = ref.sigma()
-        for k in FREE:
-            d = _d(k, res.parameters[k], ref.parameters[k]) / sig[k]
-            assert abs(d) < 0.05, f"{kind} {k}: scan - per-pulse = {d:.4f} sigma"
-            r = res.sigma()[k] / sig[k]
-            assert abs(r - 1) < 1e-3, f"{kind} {k}: sigma ratio {r:.5f}"
-        nis_ref = np.array([u.nis for u in ref.updates])
-        nis = np.array([u.nis for u in res.updates])
-        assert abs(nis.mean() - nis_ref.mean()) < 0.01, f"{kind}: mean NIS {nis.mean():.4f} vs {nis_ref.mean():.4f}"
+def _same(a, b) -> list:
+    """Where two results differ bit for bit: parameters, covariance, the update records, the history."""
+    bad = [k for k in a.parameters if not np.array_equal(a.parameters[k], b.parameters[k])]
+    if not np.array_equal(a.covariance, b.covariance):
+        bad.append("covariance")
+    ua = [(u.t, u.row, u.set_id, u.source, u.slit, u.innovation_s, u.S_s2, u.nis, u.k, u.nis_limit) for u in a.updates]
+    ub = [(u.t, u.row, u.set_id, u.source, u.slit, u.innovation_s, u.S_s2, u.nis, u.k, u.nis_limit) for u in b.updates]
+    if ua != ub:
+        bad.append("updates")
+    for k in ("x_post", "P_post"):
+        if not np.array_equal(np.asarray(a.history[k]), np.asarray(b.history[k])):
+            bad.append(k)
+    if a.events != b.events:
+        bad.append("events")
+    return bad
+
+
+def test_a_stream_in_any_chunks_gives_the_whole_tape_bit_for_bit(runs):
+    """The one engine, fed the rows one at a time (a live stream) or in random chunks (what a pipe delivers), gives
+    the result of the whole tape pushed at once, bit for bit: a data set is tracked when it ends, and nothing in it
+    depends on the other sets (the sky grid) or on how the rows arrived."""
+    sim, tape, cfg, out = runs
+    src, sl = list(sim.source), np.asarray(sim.slit)
+    init = batch_initializer(cfg, FREE, labels=lambda rows: ([src[i] for i in rows], sl[rows]))
+    rng = np.random.default_rng(11)
+    for kind in ("ekf", "ukf"):
+        st = FilterSettings(kind=kind, process=ProcessNoise.none())
+        one = ScanTracker(tape.epoch, cfg, FREE, st, initializer=init, inflate=1e4)
+        for i, (s_, t, k, w) in enumerate(zip(tape.set_id.tolist(), tape.t.tolist(), tape.kind.tolist(),
+                                              tape.width.tolist())):
+            one.push(s_, t, k, w, i)
+        bad = _same(out[kind], one.finish(smooth=True))
+        assert not bad, f"{kind}, row by row: differs in {bad}"
+        chunks = ScanTracker(tape.epoch, cfg, FREE, st, initializer=init, inflate=1e4)
+        cuts = np.sort(rng.choice(np.arange(1, len(tape)), 40, replace=False))
+        for a, b in zip(np.concatenate([[0], cuts]), np.concatenate([cuts, [len(tape)]])):
+            chunks.push_rows(tape.set_id[a:b], tape.t[a:b], tape.kind[a:b], tape.width[a:b], np.arange(a, b))
+        bad = _same(out[kind], chunks.finish(smooth=True))
+        assert not bad, f"{kind}, in chunks: differs in {bad}"
 
 
 def test_agrees_with_batch_on_same_pulses(runs):
     sim, tape, cfg, out = runs
     truth = {k: v for k, v in sim.truth["parameters"].items() if k not in ("ra_deg", "dec_deg")}
-    for kind, (_, res) in out.items():
+    for kind, res in out.items():
         sources = [None] * len(tape)
         slits = np.zeros(len(tape), dtype=np.int64)
         for u in res.updates:
@@ -98,7 +119,7 @@ def test_agrees_with_batch_on_same_pulses(runs):
 
 def test_covariances_symmetric_positive_definite(runs):
     *_, out = runs
-    for kind, (_, res) in out.items():
+    for kind, res in out.items():
         P = np.array(res.filter._raw["P_post"][1:])
         scale = np.sqrt(np.einsum("kii->ki", P))
         C = P / scale[:, :, None] / scale[:, None, :]          # correlation matrices
@@ -116,7 +137,7 @@ def test_noise_pulses_do_not_update_beyond_the_gate_rate():
     0.999 Poisson quantile of ``2 x 50/s x sum 2 sqrt(limit S)``."""
     sim, tape, cfg, init = _sim(4242, noise_rate_hz=28.5 + 50.0)
     st = FilterSettings(kind="ekf", process=ProcessNoise.none())
-    for res in (track_tape_scan(tape, cfg, FREE, st, initializer=init, inflate=100.0),):
+    for res in (track_tape(tape, cfg, FREE, st, initializer=init, inflate=100.0),):
         noise = sum(1 for u in res.updates if sim.source[u.row] is None)
         width = sum(2.0 * np.sqrt(min(u.nis_limit, res.filter.gate) * u.S_s2) for u in res.updates)
         mu = 2.0 * (28.5 + 50.0) * width
@@ -165,31 +186,38 @@ def test_vectorised_pieces_match_references():
     assert np.all(off_np[vis] <= sensor.field_halfwidth_deg)
 
 
-def test_track_cli_engines_agree(runs, tmp_path):
-    """``spintrack track --engine scan`` writes the same solution as the per-pulse engine (in its sigmas),
-    and records the engine."""
+def test_track_file_and_stdin_write_the_same_solution(runs, tmp_path):
+    """``spintrack track FILE`` and ``cat FILE | spintrack track -`` (the issue's target) write byte-identical
+    solutions, and ``--stream`` prints one line per update, in order, with the solution's last state."""
     import json
+    import subprocess
+    import sys
 
-    from spintrack.filters.cli.command import main
     from spintrack.filters.io.simulation import truth_document, write_json
     from spintrack.filters.io.tape import write_tape
 
     sim, tape, cfg, _ = runs
     write_tape(tmp_path / "tape.csv", tape)
     write_json(tmp_path / "truth.json", truth_document(sim))
-    docs = {}
-    for engine in ("scan", "per-pulse"):
-        out = tmp_path / f"{engine}.json"
-        assert main(["track", str(tmp_path / "tape.csv"), "--config", str(CONFIG), "--free", ",".join(FREE),
-                     "--truth", str(tmp_path / "truth.json"), "--labels-from-truth", "--engine", engine,
-                     "--out", str(out)]) == 0
-        docs[engine] = json.loads(out.read_text())
-    a, b = docs["scan"], docs["per-pulse"]
-    assert a["engine"] == "scan" and b["engine"] == "per-pulse"
-    assert a["n_used"] == b["n_used"], (a["n_used"], b["n_used"])
-    for k in FREE:
-        d = _d(k, a["filter_parameters"][k], b["filter_parameters"][k]) / b["filter_sigma"][k]
-        assert abs(d) < 0.05, f"{k}: scan - per-pulse = {d:.4f} sigma"
+    common = ["--config", str(CONFIG), "--free", ",".join(FREE), "--truth", str(tmp_path / "truth.json"),
+              "--labels-from-truth"]
+    cmd = [sys.executable, "-m", "spintrack.filters.cli", "track"]
+    r1 = subprocess.run(cmd + [str(tmp_path / "tape.csv"), "--out", str(tmp_path / "file.json")] + common,
+                        capture_output=True, text=True, timeout=300)
+    assert r1.returncode == 0, r1.stderr
+    with open(tmp_path / "tape.csv") as stdin:
+        r2 = subprocess.run(cmd + ["-", "--stream", "--out", str(tmp_path / "stdin.json")] + common, stdin=stdin,
+                            capture_output=True, text=True, timeout=300)
+    assert r2.returncode == 0, r2.stderr
+    a, b = (tmp_path / "file.json").read_bytes(), (tmp_path / "stdin.json").read_bytes()
+    assert a == b, "the solutions from the file and from standard input differ"
+    doc = json.loads(a)
+    lines = [json.loads(x) for x in r2.stdout.splitlines()]
+    assert len(lines) == doc["n_used"] > 1000
+    assert [x["row"] for x in lines] == sorted(x["row"] for x in lines)
+    last = lines[-1]
+    for k in ("xi1_deg", "xi2_deg"):
+        assert last["state"][k] == doc["filter_parameters"][k], k
 
 
 def test_no_update_outside_its_acceptance_region(runs):
@@ -198,7 +226,7 @@ def test_no_update_outside_its_acceptance_region(runs):
     clutter test applies ``2 (log P_D N + log f_w - log rate)``, the region where the source hypothesis wins),
     and that region is never wider than the chi-square gate."""
     *_, out = runs
-    for kind, (_, res) in out.items():
+    for kind, res in out.items():
         nis = np.array([u.nis for u in res.updates])
         lim = np.array([u.nis_limit for u in res.updates])
         worst = float(np.max(nis - lim))
@@ -238,7 +266,7 @@ def test_history_and_update_records_as_the_filter_builds_them(runs):
     """The engine's history (built from its arrays) equals :attr:`Filter.history`'s own conversion of the raw
     per-update lists; the lazily created Update records behave as a list and point into that history."""
     *_, out = runs
-    res = out["ekf"][1]
+    res = out["ekf"]
     f = res.filter
     fast = f.history
     f._hist = None
@@ -254,29 +282,36 @@ def test_history_and_update_records_as_the_filter_builds_them(runs):
     assert np.array_equal(ts[ks], np.array([u.t for u in ups])), "Update.k does not index the history"
 
 
-def test_fixed_point_fallback_reproduces_per_pulse(runs, monkeypatch):
-    """Sets whose associations do not settle fall back to the exact fixed point of the per-pulse filter
-    (forced here for every set): the per-pulse engine's associations exactly, its estimates to 0.01 sigma."""
+def test_fixed_point_fallback_agrees_with_the_rounds_and_the_batch(runs, monkeypatch):
+    """Sets whose associations do not settle fall back to the exact fixed point of the per-pulse rules (forced
+    here for every set): it must take the rounds' decisions on > 99.5 % of the pulses and, like them, reach the
+    batch solution of its own associated pulses (diffuse prior, no process noise)."""
     sim, tape, cfg, out = runs
-    ref = out["ekf"][0]
+    ref = out["ekf"]
     monkeypatch.setattr(scan_engine, "ONE_PASS_SETTLED", -1.0)
     src, sl = list(sim.source), np.asarray(sim.slit)
     init = batch_initializer(cfg, FREE, labels=lambda rows: ([src[i] for i in rows], sl[rows]))
-    res = track_tape_scan(tape, cfg, FREE, FilterSettings(kind="ekf", process=ProcessNoise.none()),
-                          initializer=init, inflate=1e4)
+    res = track_tape(tape, cfg, FREE, FilterSettings(kind="ekf", process=ProcessNoise.none()),
+                     initializer=init, inflate=1e4)
     differ = len({u.row for u in ref.updates} ^ {u.row for u in res.updates})
-    assert differ == 0, f"{differ} associations differ from the per-pulse engine"
-    sig = ref.sigma()
-    worst = max(abs(_d(k, res.parameters[k], ref.parameters[k])) / sig[k] for k in FREE)
-    assert worst < 0.01, f"fixed point vs per-pulse: {worst:.4f} sigma"
+    assert differ <= 0.005 * len(tape), f"{differ} associations differ from the rounds'"
+    truth = {k: v for k, v in sim.truth["parameters"].items() if k not in ("ra_deg", "dec_deg")}
+    sources = [None] * len(tape)
+    slits = np.zeros(len(tape), dtype=np.int64)
+    for u in res.updates:
+        sources[u.row], slits[u.row] = u.source, u.slit
+    obs = batch.observations_from_labels(tape, sources, slits, cfg, skip=())
+    sol = batch.solve(obs, truth, FREE, sigma_us=cfg.sensor.transit_sigma_us, reject_k=None)
+    worst = max(abs(_d(k, res.parameters[k], sol.parameters[k])) / sol.sigma_apriori[k] for k in FREE)
+    assert worst < 0.2, f"fixed point vs batch: {worst:.4f} sigma"
 
 
 @pytest.mark.parametrize("spread_s", [100.0, 7200.0])
 def test_set_directions_against_sky(spread_s):
-    """The engine's sky directions (one node for a short pass, interpolated nodes for a long one; planets at
-    each set's time) against :meth:`spintrack.filters.scanner.sky.Sky.directions` at each set's time: the module
-    docstring's bounds, 0.009 arcsec (one node over 60 s either side) and 5e-4 arcsec (interpolation), and
-    the same computation for the planets (1e-6 arcsec)."""
+    """The engine's sky directions (stars interpolated on the fixed 600 s grid, planets at each set's time) against
+    :meth:`spintrack.filters.scanner.sky.Sky.directions` at each set's time, for a short and a long pass: the
+    interpolation bound, 2.1 arcsec (2 pi 600 s / 86400 s)^2 / 8 = 5e-4 arcsec, and the same computation for the
+    planets (1e-6 arcsec); a set asked for alone gets the same numbers as with the others."""
     cfg = load_config(CONFIG)
     scenario = load_scenario("ats3-day269")
     sky = Sky(scenario.epoch, cfg, FixedAxis.spin_axis(scenario.attitude))
@@ -284,7 +319,9 @@ def test_set_directions_against_sky(spread_s):
     keep = np.concatenate([np.arange(0, n_star, 3), n_star + np.arange(len(sky.planets))])
     times = {s: 30.0 + spread_s * f for s, f in zip(range(1, 6), (0.0, 0.31, 0.52, 0.77, 1.0))}   # off the nodes
     got = set_directions(sky, keep, times)
-    bound = {100.0: 0.009, 7200.0: 5e-4}[spread_s]
+    alone = set_directions(sky, keep, {3: times[3]})
+    assert np.array_equal(alone[3], got[3])
+    bound = 2.1 * (2 * np.pi * 600.0 / 86400.0) ** 2 / 8.0
     for s, t in times.items():
         ref = sky.directions(s, t)[keep]
         ang = np.degrees(np.linalg.norm(got[s] - ref, axis=1)) * 3600.0      # chord = angle (rad) here
@@ -305,8 +342,9 @@ def test_first_at_least_decides_on_the_difference():
 
 def test_a_gap_in_the_data_is_not_a_divergence():
     """A 30 s gap from the middle of a data set into a later one (the issue's robustness case): no pulses arrive,
-    so no filter can associate the transits predicted meanwhile. Reference: the per-pulse tracker on the same rows, which does
-    not diverge there; the scan engine must not either, and must take the same updates."""
+    so no filter can associate the transits predicted meanwhile. The engine must not diverge, and after the gap
+    it must keep tracking as it does on a clean pass (tests/test_sequential.py's truth-recovery criteria): at least
+    95 % of its updates are the truth's star pulses, covering at least 90 % of the star pulses after the gap."""
     scenario = dataclasses.replace(load_scenario("ats3-day269"), n_sets=4)
     sim = simulate(scenario, 31)
     tape, cfg = simulation_to_tape(scenario, sim), load_config(CONFIG)
@@ -315,11 +353,11 @@ def test_a_gap_in_the_data_is_not_a_divergence():
     sub = tape.select(keep)
     src, sl = list(sim.source), np.asarray(sim.slit)
     init_sub = batch_initializer(cfg, FREE, labels=lambda rows: ([src[keep[i]] for i in rows], sl[keep[rows]]))
-    st = FilterSettings()
-    ref = track_tape(sub, cfg, FREE, st, initializer=init_sub)
-    res = track_tape_scan(sub, cfg, FREE, st, initializer=init_sub)
+    res = track_tape(sub, cfg, FREE, FilterSettings(), initializer=init_sub)
     diverged = [e for e in res.events if e["event"] == "divergence"]
-    assert not [e for e in ref.events if e["event"] == "divergence"]
     assert not diverged, diverged
-    rows_ref, rows = {u.row for u in ref.updates}, {u.row for u in res.updates}
-    assert len(rows_ref ^ rows) <= 0.005 * len(rows_ref)
+    after = [u for u in res.updates if u.t > t_gap + 30.0]
+    right = np.mean([src[keep[u.row]] == u.source and sl[keep[u.row]] == u.slit for u in after])
+    stars = sum(1 for i in keep if sim.t[i] > t_gap + 30.0 and src[i] and src[i].startswith("HIP "))
+    assert right > 0.95, f"{right:.3f} of the updates after the gap match the truth labels"
+    assert len(after) > 0.9 * stars, f"{len(after)} updates after the gap for {stars} star pulses"
