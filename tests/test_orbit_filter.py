@@ -12,6 +12,8 @@ from scipy import stats
 
 from spintrack.filters.navigation import differential_correction as N
 from spintrack.filters.navigation import orbit_filter as OF
+from spintrack.filters.navigation import orbit_transits as OT
+from spintrack.filters.navigation import star_directions as SD
 from spintrack.filters.estimation.consistency import mean_bounds95
 from spintrack.models.orbit import simulate_nav as S
 from spintrack.models.timescales import time_from_utc
@@ -29,7 +31,7 @@ def sim():
 
 @pytest.fixture(scope="module")
 def stars(sim):
-    return OF.simulate_star_transits(sim, 3, sigma_us=0.0, magnitude_limit=3.0)
+    return OT.simulate_star_transits(sim, 3, sigma_us=0.0, magnitude_limit=3.0)
 
 
 def _epoch(sim):
@@ -58,7 +60,7 @@ def _observations(sim, stars, rng, star_sigma_us, moon_sigma_us):
     st["tau_s"] = stars["tau_s"] + (st["t"] - stars["t"])
     st["sigma_s"] = np.full(stars["t"].size, max(star_sigma_us, 30.0) * 1e-6)
     moon_t = sim.t + (rng.normal(0.0, moon_sigma_us * 1e-6, len(sim)) if moon_sigma_us else 0.0)
-    obs = OF.transits_from_simulation(sim, st, attitude="true", moon_sigma_us=max(moon_sigma_us, 5.0), moon_t=moon_t)
+    obs = OT.transits_from_simulation(sim, st, attitude="true", moon_sigma_us=max(moon_sigma_us, 5.0), moon_t=moon_t)
     obs.set_attitude = _given_attitude(sim, obs, rng)
     return obs
 
@@ -79,8 +81,8 @@ def test_star_direction_matches_skyfield(sim):
     t = timescale().tdb_jd(epoch.whole, epoch.tdb_fraction + tau / 86400.0)
     ref = eph.apparent_star_directions(C.to_skyfield_stars(stars), t, x[:3], x[3:])
     sun, _ = eph.apparent_body("sun", t, x[:3], x[3:])
-    u = OF.astrometric_star_directions(stars, epoch, tau)
-    mine = OF.apparent_star_direction(u, OF._earth_velocity_km_s(epoch, [tau]) + x[3:])
+    u = SD.astrometric_star_directions(stars, epoch, tau)
+    mine = SD.apparent_star_direction(u, SD.earth_velocity_km_s(epoch, [tau]) + x[3:])
     mas = np.degrees(np.linalg.norm(np.cross(mine, ref), axis=1)) * 3.6e6
     elong = np.arccos(np.clip(ref @ np.ravel(sun), -1, 1))
     deflection = 4.0724 / np.tan(elong / 2.0)
@@ -191,7 +193,7 @@ def test_agrees_with_batch_solution(sim):
     xbar = sim.truth_state + PERTURB
     sol = N.solve_orbit(nav, xbar, _epoch(sim), force_model=sim.force_model, tables=sim.tables)
     assert sol.converged, sol.reason
-    obs = OF.transits_from_simulation(sim, None, attitude="true", moon_sigma_us=sigma_us, moon_t=nav.t)
+    obs = OT.transits_from_simulation(sim, None, attitude="true", moon_sigma_us=sigma_us, moon_t=nav.t)
     settings = OF.OrbitFilterSettings(estimate_attitude=False, accel_noise_km_s2_sqrt_s=0.0)
     res = OF.track_orbit(obs, xbar, prior, _epoch(sim), force_model=sim.force_model, tables=sim.tables,
                          settings=settings, smooth=True, iterations=2)

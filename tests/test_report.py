@@ -13,7 +13,9 @@ import numpy as np
 import pytest
 
 from spintrack.filters.estimation import batch
-from spintrack.filters.report import report as rp
+from spintrack.filters.report import figures as rf
+from spintrack.filters.report import inputs as ri
+from spintrack.filters.report import summary as rs
 from spintrack.filters.cli.command import main
 from spintrack.filters.io.simulation import simulation_to_tape, truth_document, write_json
 from spintrack.filters.io.config import load_config
@@ -108,8 +110,8 @@ def test_timing_shift_of_one_star_stands_out(pass2):
     rows = np.array([s == SIRIUS for s in sim.source])
     shifted = dataclasses.replace(tape, t=tape.t + np.where(rows, shift_us * 1e-6, 0.0))
     doc = _solve(shifted, sim, cfg, reject_k=None)
-    inp = rp.gather(doc, shifted, cfg, "shifted", truth_path=str(d / "truth.json"))
-    means = [r for r in rp.residual_means(inp) if r["n"] >= 20]
+    inp = ri.gather(doc, shifted, cfg, "shifted", truth_path=str(d / "truth.json"))
+    means = [r for r in rf.residual_means(inp) if r["n"] >= 20]
     z = sorted(means, key=lambda r: -abs(r["mean_us"]) / r["standard_error_us"])
     top = [r["source"] for r in z[:3]]
     sirius = [r for r in means if r["source"] == SIRIUS]
@@ -126,13 +128,13 @@ def test_filter_report_nis_series_reproduces_file(pass2):
     assert main(["track", str(d / "tape.csv"), "--config", str(CONFIG), "--filter", "ekf", "--free", ",".join(FREE),
                  "--truth", str(d / "truth.json"), "--out", str(trk)]) == 0
     doc = json.loads(trk.read_text())
-    inp = rp.gather(doc, tape, cfg, "tape.csv", truth_path=str(d / "truth.json"))
+    inp = ri.gather(doc, tape, cfg, "tape.csv", truth_path=str(d / "truth.json"))
     fs = inp.filter_series
     assert fs["nis"].size == doc["consistency"]["nis_count"]
     assert abs(fs["nis"].mean() - doc["consistency"]["nis_mean"]) < 1e-9, (fs["nis"].mean(), doc["consistency"]["nis_mean"])
     assert abs(fs["nees"][-1] - doc["consistency"]["nees_final"]) < 1e-6 * doc["consistency"]["nees_final"]
     out = d / "plots_track"
-    rp.build_report(inp, out)
+    rs.build_report(inp, out)
     text = _check_report_dir(out, ["residuals", "residual_means", "pulse_map", "sky_track", "nis", "whiteness"])
     assert "NIS mean" in text and "Ljung-Box" in text and "NEES" in text
 
@@ -144,7 +146,7 @@ def test_tangent_plane_analytic():
     north = np.cross(centre, east)
     theta = math.radians(30.0 / 3600.0)
     v = math.cos(theta) * centre + math.sin(theta) * (0.6 * east + 0.8 * north)
-    xy = rp.tangent_plane_arcsec(v, centre)[0]
+    xy = rf.tangent_plane_arcsec(v, centre)[0]
     expect = math.degrees(math.tan(theta)) * 3600.0 * np.array([0.6, 0.8])
     assert np.allclose(xy, expect, rtol=1e-12), (xy, expect)
 
@@ -153,7 +155,7 @@ def test_triplet_members():
     scan = [0, 0, 0, 0, 1, 1, 1]
     src = ["A", "A", "A", None, "A", "A", "B"]
     slit = [1, 2, 3, 0, 1, 3, 2]
-    assert rp.triplet_members(scan, src, slit).tolist() == [True, True, True, False, False, False, False]
+    assert rf.triplet_members(scan, src, slit).tolist() == [True, True, True, False, False, False, False]
 
 
 def test_guide_figures_exist_small_and_not_blank():

@@ -21,7 +21,9 @@ from functools import lru_cache
 import numpy as np
 import pytest
 
-from spintrack.filters.explorer.sun_earth_filter import (DEFAULT_FREE, KIND_AMPLITUDE, KIND_EARTH, KIND_SUN, SunEarthLayout, SunEarthProcessNoise, SunEarthRows, SunEarthSettings, consistency, state_errors, track_rows)
+from spintrack.filters.explorer.sun_earth_filter import SunEarthSettings, consistency, state_errors, track_rows
+from spintrack.filters.explorer.sun_earth_model import (DEFAULT_FREE, KIND_AMPLITUDE, KIND_EARTH, KIND_SUN, SunEarthLayout,
+                                                       SunEarthProcessNoise, SunEarthRows)
 from spintrack.models.attitude_explorer import DAY_S
 from spintrack.models.explorer_orbit import Orbit, earth_vector_er
 from spintrack.models.frames import ra_dec_to_axis, xi_from_axis
@@ -198,7 +200,7 @@ def test_measurement_residuals_against_numpy_geometry():
     (Appendix IV "Examination"): horizon ``(o . e - cos(rho + alpha)) / (d/dt)``, solar transit
     ``j4 . S / (d/dt)`` (central differences), amplitude ``k - i4 . S``; the flat-spin model equals
     ExplorerSpin; the Jacobian equals central differences of the residual."""
-    from spintrack.filters.explorer.sun_earth_filter import ALL_PARAMS, FlatExplorerSpin, _kernels
+    from spintrack.filters.explorer.sun_earth_model import ALL_PARAMS, FlatExplorerSpin, row_kernels
     from spintrack.models.attitude_explorer import ExplorerSpin, explorer_params
     from spintrack.models.jaxconfig import jnp
 
@@ -222,7 +224,7 @@ def test_measurement_residuals_against_numpy_geometry():
                 (KIND_SUN, 0): fan[1] / ((fan[2] - fan[0]) / 2e-4),
                 (KIND_AMPLITUDE, 0): 0.7 - M[1, 0] @ SUN}
     for (kind, ch), want in expected.items():
-        jac, _ = _kernels(kind, ch, DEFAULT_FREE, FlatExplorerSpin)
+        jac, _ = row_kernels(kind, ch, DEFAULT_FREE, FlatExplorerSpin)
         r, J = jac(x, q, t_state, t, SUN, d, 0.7)
         assert abs(float(r) - want) < 1e-8 * max(1.0, abs(want)), (kind, float(r), want)
         step = np.array([1e-5, 1e-5, 1e-3, 1e-3, 1e-5, 1e-7])

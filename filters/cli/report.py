@@ -5,7 +5,7 @@
     spintrack report SOLUTION.json --tape TAPE --plots DIR [--config CFG]
                      [--labels IDS.csv | --truth TRUTH.json] [--no-filter-rerun]
 
-Draws the PNG figures of :mod:`spintrack.filters.report.report` into ``DIR`` with
+Draws the PNG figures of :mod:`spintrack.filters.report.figures` into ``DIR`` with
 ``DIR/report.md`` linking them. The configuration defaults to the one the
 tape names in its ``config`` metadata (simulated tapes do). Labels come from
 ``--labels``, ``--truth`` (which also adds the truth axis and NEES), else
@@ -39,7 +39,8 @@ def register(subparsers) -> None:
 def cmd_report(args) -> int:
     from pathlib import Path
 
-    from spintrack.filters.report import report
+    from spintrack.filters.report import inputs as report_inputs
+    from spintrack.filters.report.summary import build_report
     from spintrack.filters.io.solution import read_solution
     from spintrack.filters.io.tape import read_tape
 
@@ -47,16 +48,16 @@ def cmd_report(args) -> int:
         raise UsageError("give --labels or --truth, not both")
     doc = read_solution(args.solution)
     tape = read_tape(args.tape)
-    config = report.config_for(tape, args.config)
+    config = report_inputs.config_for(tape, args.config)
     from spintrack.filters.cli.progress import stage
 
-    rerun = report.is_filter(doc) and not args.no_filter_rerun
+    rerun = report_inputs.is_filter(doc) and not args.no_filter_rerun
     what = ("labels" if args.labels or args.truth else "identification") + (", filter re-run" if rerun else "")
     with stage(f"report: residuals ({what})", quiet=args.quiet):
-        inputs = report.gather(doc, tape, config, Path(args.tape).name, labels_path=args.labels,
-                               truth_path=args.truth, filter_series=not args.no_filter_rerun)
+        inputs = report_inputs.gather(doc, tape, config, Path(args.tape).name, labels_path=args.labels,
+                                      truth_path=args.truth, filter_series=not args.no_filter_rerun)
     with stage("report: figures", total=6 if inputs.filter_series is not None else 4, quiet=args.quiet) as advance:
-        result = report.build_report(inputs, args.plots, progress=advance)
+        result = build_report(inputs, args.plots, progress=advance)
     if not args.quiet:
         names = ", ".join(p.name for p in result["figures"].values())
         print(f"spintrack: report: {len(result['figures'])} figures ({names}) and {result['summary']}",

@@ -28,7 +28,7 @@ from __future__ import annotations
 
 import sys
 
-from spintrack.filters.cli.common import EXIT_OK, UsageError
+from spintrack.filters.cli.common import EXIT_OK, UsageError, read_truth
 
 
 def register(subparsers) -> None:
@@ -79,115 +79,85 @@ def _rows_from_stdin(name="<stdin>"):
     return ts, rows()
 
 
-def cmd_track(args) -> int:
-    import json
-    import math
-
-    import numpy as np
-
+def _layout(args, config):
+    """The state layout of ``--free`` (default: the configuration's ``[solve] free`` plus ``sddot_deg_s2``)."""
     from spintrack.filters.scanner import sequential as sq
-    from spintrack.filters.io.config import load_config
-    from spintrack.filters.estimation.consistency import consistency_block
-    from spintrack.models.errors import InputError
-    from spintrack.filters.io.solution import minimal_document, write_solution
 
-    config = load_config(args.config)
-    if config.sensor.type == "sun-earth":  # Explorer XI sun/earth rows (issue 7)
-        from spintrack.filters.cli.track_sun_earth import run as run_sun_earth
-        return run_sun_earth(args, config, None)
     free = ([f.strip() for f in args.free.split(",") if f.strip()] if args.free
             else list(dict.fromkeys(list(config.solve.free) + ["sddot_deg_s2"])))
     try:
-        layout = sq.Layout(free)
+        return sq.Layout(free)
     except (KeyError, ValueError) as exc:
         raise UsageError(f"--free: {exc}") from None
-    if args.labels_from_truth and not args.truth:
-        raise UsageError("--labels-from-truth needs --truth")
-    noise = sq.ProcessNoise() if args.axis_noise is None else sq.ProcessNoise(axis_arcsec_per_sqrt_h=args.axis_noise)
-    settings = sq.FilterSettings(kind=args.filter, sigma_us=config.sensor.transit_sigma_us, process=noise)
 
-    truth = None
-    if args.truth:
-        from spintrack.models.errors import read_json
 
-        truth = read_json(args.truth)
-        if truth.get("format") != "spintrack-truth/1":
-            raise InputError(args.truth, None, "not a spintrack-truth/1 document")
+def _truth_labels(truth):
+    """``labels(rows) -> (sources, slits)`` from a truth document's rows (``--labels-from-truth``)."""
+    import numpy as np
 
-    if args.tape == "-":
-        ts, rows = _rows_from_stdin()
-        epoch = ts.epoch
-    else:
-        from spintrack.filters.io.tape import read_tape
+    trows = truth.get("rows", [])
+    src = [r.get("source") for r in trows]
+    sl = np.array([r.get("slit") or 0 for r in trows], dtype=np.int64)
+    return lambda idx: ([src[i] for i in idx], sl[idx])
 
-        tape = read_tape(args.tape)
-        epoch = tape.epoch
-        rows = None
 
-    rotation = None
-    if config.frame == "mean-of-date":
-        from spintrack.models.ephemeris import mean_of_date_rotation
-        from spintrack.models.timescales import time_from_utc
-
-        rotation = mean_of_date_rotation(time_from_utc(epoch))
-    labels = None
-    if args.labels_from_truth:
-        trows = truth.get("rows", [])
-        src = [r.get("source") for r in trows]
-        sl = np.array([r.get("slit") or 0 for r in trows], dtype=np.int64)
-        labels = lambda idx: ([src[i] for i in idx], sl[idx])  # noqa: E731
-    init = sq.batch_initializer(config, layout.free, labels=labels, rotation=rotation, frame=config.frame)
+def _stream_updates(free):
+    """``on_update(up, f)`` printing one JSON line per state update on standard output (``--stream``)."""
+    import json
+    import math
 
     out = sys.stdout
 
     def on_update(up, f):
-        if not args.stream:
-            return
         st = f.state
         line = {"t": up.t, "row": up.row, "set": up.set_id, "source": up.source, "slit": up.slit,
                 "innovation_us": up.innovation_s * 1e6, "nis": up.nis,
-                "state": {k: float(v) for k, v in zip(layout.free, st.x)},
-                "sigma": {k: float(math.sqrt(max(st.P[i, i], 0.0))) for i, k in enumerate(layout.free)}}
+                "state": {k: float(v) for k, v in zip(free, st.x)},
+                "sigma": {k: float(math.sqrt(max(st.P[i, i], 0.0))) for i, k in enumerate(free)}}
         out.write(json.dumps(line) + "\n")
         out.flush()
 
-    def on_event(e):
-        print(f"spintrack: track: {e['event']} at t={e['t']:.3f} s {e.get('how', e.get('reason', ''))}",
-              file=sys.stderr, flush=True)
+    return on_update
 
+
+def _print_event(e):
+    print(f"spintrack: track: {e['event']} at t={e['t']:.3f} s {e.get('how', e.get('reason', ''))}",
+          file=sys.stderr, flush=True)
+
+
+def _choose_engine(args, streaming_rows: bool) -> str:
+    """``--engine``, default ``scan`` for a tape file without ``--stream``, else ``per-pulse``."""
     engine = args.engine
     if engine is None:
-        engine = "per-pulse" if (args.stream or rows is not None) else "scan"
-    if engine == "scan" and (args.stream or rows is not None):
+        engine = "per-pulse" if (args.stream or streaming_rows) else "scan"
+    if engine == "scan" and (args.stream or streaming_rows):
         raise UsageError("--engine scan needs a tape file without --stream (it processes whole data sets)")
-    try:
-        if engine == "scan":
-            from spintrack.filters.scanner.scan_engine import track_tape_scan
+    return engine
 
-            res = track_tape_scan(tape, config, layout.free, settings, initializer=init, inflate=args.inflate,
-                                  smooth=args.smooth, rotation=rotation, on_event=on_event)
-        else:
-            tr = sq.Tracker(epoch, config, layout.free, settings, initializer=init, inflate=args.inflate,
-                            rotation=rotation, on_update=on_update, on_event=on_event)
-            if rows is None:
-                for i, (sid, t, kind, w) in enumerate(zip(tape.set_id.tolist(), tape.t.tolist(),
-                                                          tape.kind.tolist(), tape.width.tolist())):
-                    tr.push(sid, t, kind, w, i)
-            else:
-                i = 0
-                for row in rows:
-                    tr.push(row.set_id, row.t, row.kind, row.width, i)
-                    i += 1
-            tr.finish()
-            res = sq.result_of(tr, smooth=args.smooth)
-    except RuntimeError as exc:
-        raise InputError(args.tape if args.tape != "-" else "<stdin>", None, str(exc)) from None
 
-    errors = covs = None
-    if truth is not None:
-        tp = {k: float(v) for k, v in truth["parameters"].items()}
-        errors, covs = sq.truth_state_errors(res, tp)
-    cons = consistency_block(res.updates, errors, covs)
+def _run_per_pulse(tr, tape, rows):
+    """Push every pulse (of ``tape``, or of the ``rows`` read from standard input) into tracker ``tr``."""
+    if rows is None:
+        for i, (sid, t, kind, w) in enumerate(zip(tape.set_id.tolist(), tape.t.tolist(),
+                                                  tape.kind.tolist(), tape.width.tolist())):
+            tr.push(sid, t, kind, w, i)
+    else:
+        i = 0
+        for row in rows:
+            tr.push(row.set_id, row.t, row.kind, row.width, i)
+            i += 1
+    tr.finish()
+
+
+def solution_document(res, cons, epoch, config, layout, args, noise, engine) -> dict:
+    """The ``spintrack-solution/1`` document of a :class:`spintrack.filters.scanner.sequential.TrackResult`
+    (smoothed with ``--smooth``), its consistency block ``cons``, the engine and process noise, and a
+    warning when the model does not fit the pulses."""
+    import numpy as np
+
+    from spintrack.filters.io.solution import minimal_document
+    from spintrack.filters.scanner import sequential as sq
+
     use_smooth = args.smooth and res.smoothed_parameters is not None
     params = res.smoothed_parameters if use_smooth else res.parameters
     sigma = res.sigma(smoothed=use_smooth)
@@ -224,6 +194,67 @@ def cmd_track(args) -> int:
                         f"after every re-acquisition){hint}")
     if warnings:
         doc["warnings"] = warnings
+    return doc
+
+
+def cmd_track(args) -> int:
+    from spintrack.filters.scanner import sequential as sq
+    from spintrack.filters.io.config import load_config
+    from spintrack.filters.estimation.consistency import consistency_block
+    from spintrack.models.errors import InputError
+    from spintrack.filters.io.solution import write_solution
+
+    config = load_config(args.config)
+    if config.sensor.type == "sun-earth":  # Explorer XI sun/earth rows (issue 7)
+        from spintrack.filters.cli.track_sun_earth import run as run_sun_earth
+        return run_sun_earth(args, config, None)
+    layout = _layout(args, config)
+    if args.labels_from_truth and not args.truth:
+        raise UsageError("--labels-from-truth needs --truth")
+    noise = sq.ProcessNoise() if args.axis_noise is None else sq.ProcessNoise(axis_arcsec_per_sqrt_h=args.axis_noise)
+    settings = sq.FilterSettings(kind=args.filter, sigma_us=config.sensor.transit_sigma_us, process=noise)
+    truth = read_truth(args.truth) if args.truth else None
+
+    tape = rows = None
+    if args.tape == "-":
+        ts, rows = _rows_from_stdin()
+        epoch = ts.epoch
+    else:
+        from spintrack.filters.io.tape import read_tape
+
+        tape = read_tape(args.tape)
+        epoch = tape.epoch
+
+    rotation = None
+    if config.frame == "mean-of-date":
+        from spintrack.models.ephemeris import mean_of_date_rotation
+        from spintrack.models.timescales import time_from_utc
+
+        rotation = mean_of_date_rotation(time_from_utc(epoch))
+    labels = _truth_labels(truth) if args.labels_from_truth else None
+    init = sq.batch_initializer(config, layout.free, labels=labels, rotation=rotation, frame=config.frame)
+
+    engine = _choose_engine(args, rows is not None)
+    try:
+        if engine == "scan":
+            from spintrack.filters.scanner.scan_engine import track_tape_scan
+
+            res = track_tape_scan(tape, config, layout.free, settings, initializer=init, inflate=args.inflate,
+                                  smooth=args.smooth, rotation=rotation, on_event=_print_event)
+        else:
+            tr = sq.Tracker(epoch, config, layout.free, settings, initializer=init, inflate=args.inflate,
+                            rotation=rotation, on_update=_stream_updates(layout.free) if args.stream else None,
+                            on_event=_print_event)
+            _run_per_pulse(tr, tape, rows)
+            res = sq.result_of(tr, smooth=args.smooth)
+    except RuntimeError as exc:
+        raise InputError(args.tape if args.tape != "-" else "<stdin>", None, str(exc)) from None
+
+    errors = covs = None
+    if truth is not None:
+        errors, covs = sq.truth_state_errors(res, {k: float(v) for k, v in truth["parameters"].items()})
+    cons = consistency_block(res.updates, errors, covs)
+    doc = solution_document(res, cons, epoch, config, layout, args, noise, engine)
     write_solution(args.out, doc)
     if args.aem:
         from spintrack.filters.io import ccsds as export
@@ -237,6 +268,6 @@ def cmd_track(args) -> int:
           + (f"; gated {cons['nis_gated_bounds95'][0]:.3f}-{cons['nis_gated_bounds95'][1]:.3f}"
              if cons.get("nis_gated_bounds95") and None not in cons["nis_gated_bounds95"] else "") + "), "
           f"{doc['divergences']} divergence(s)", file=sys.stderr)
-    for w in warnings:
+    for w in doc.get("warnings") or []:
         print(f"spintrack: warning: {w}", file=sys.stderr)
     return EXIT_OK

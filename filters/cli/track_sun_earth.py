@@ -29,8 +29,8 @@ configuration's ``[sensor] type`` is ``"sun-earth"``. Steps:
 
 Default state: ``[solve] free`` plus the precession rates ``xi1dot_deg_day``,
 ``xi2dot_deg_day`` (so that precession is tracked), restricted to the
-trackable terms (:data:`spintrack.filters.explorer.sun_earth_filter.STATE_ORDER`). Process noise:
-:class:`spintrack.filters.explorer.sun_earth_filter.SunEarthProcessNoise` defaults, ``--axis-noise``
+trackable terms (:data:`spintrack.filters.explorer.sun_earth_model.STATE_ORDER`). Process noise:
+:class:`spintrack.filters.explorer.sun_earth_model.SunEarthProcessNoise` defaults, ``--axis-noise``
 overrides the axis random walk; ``args.rate_noise`` ((deg/day)/sqrt(day)) and
 ``args.terminator_sigma_ms`` are honoured when the parser provides them.
 
@@ -47,7 +47,7 @@ import sys
 
 import numpy as np
 
-from spintrack.filters.cli.common import EXIT_OK, UsageError
+from spintrack.filters.cli.common import EXIT_OK, UsageError, read_truth
 
 INIT_WINDOW_S = 3000.0        # as the direct solution's window (sun_earth_observations.DIRECT_WINDOW_S)
 PRIOR_SIGMA = {"xi1_deg": 2.0, "xi2_deg": 2.0, "xi1dot_deg_day": 10.0, "xi2dot_deg_day": 10.0, "s0_deg": 2.0,
@@ -100,7 +100,7 @@ def initialise(data, config, layout, inflate: float):
 def rows_of(data):
     """:class:`SunEarthRows` from a SunEarthTape: a time row per spike, an amplitude row where
     present, an earth row per edge (channel decided by the filter)."""
-    from spintrack.filters.explorer.sun_earth_filter import KIND_AMPLITUDE, KIND_EARTH, KIND_SUN, SunEarthRows
+    from spintrack.filters.explorer.sun_earth_model import KIND_AMPLITUDE, KIND_EARTH, KIND_SUN, SunEarthRows
 
     ok = np.isfinite(data.amplitude)
     ns, na, ne = data.t_sun.size, int(ok.sum()), data.t_earth.size
@@ -114,87 +114,77 @@ def rows_of(data):
         row=np.concatenate([data.row_sun, data.row_sun[ok], data.row_earth]))
 
 
-def _read_truth(path):
-    from spintrack.models.errors import InputError, read_json
+def _layout(args, config):
+    """The state layout of ``--free`` (default: ``[solve] free`` plus the precession rates)."""
+    from spintrack.filters.explorer.sun_earth_model import SunEarthLayout
 
-    truth = read_json(path)
-    if truth.get("format") != "spintrack-truth/1":
-        raise InputError(path, None, "not a spintrack-truth/1 document")
-    return truth
-
-
-def run(args, config, tape) -> int:
-    """``spintrack track`` for a ``[sensor] type = "sun-earth"`` configuration (module docstring).
-    ``tape``: a :class:`spintrack.filters.io.tape.Tape`, or None to read ``args.tape``."""
-    from spintrack.filters.explorer import sun_earth_filter as sef
-    from spintrack.filters.explorer import observations as seo
-    from spintrack.filters.io.solution import minimal_document, write_solution
-
-    if args.tape == "-" and tape is None:
-        raise UsageError("track: a sun-earth tape is read from a file, not standard input")
-    if getattr(args, "labels_from_truth", False):
-        raise UsageError("--labels-from-truth applies to slit-scanner tapes (sun/earth rows carry no labels)")
-    if tape is None:
-        from spintrack.filters.io.tape import read_tape
-
-        tape = read_tape(args.tape)
     if args.free:
         wanted = [f.strip() for f in args.free.split(",") if f.strip()]
     else:
         wanted = list(dict.fromkeys(list(config.solve.free) + ["xi1dot_deg_day", "xi2dot_deg_day"]))
     try:
-        layout = sef.SunEarthLayout(wanted)
+        return SunEarthLayout(wanted)
     except (KeyError, ValueError) as exc:
         raise UsageError(f"--free: {exc}") from None
-    truth = _read_truth(args.truth) if args.truth else None
 
-    noise = sef.SunEarthProcessNoise()
+
+def _settings(args, config):
+    """(process noise, filter settings): the defaults, ``--axis-noise`` and, when the parser gives
+    them, ``args.rate_noise`` and ``args.terminator_sigma_ms``; measurement sigmas from the configuration."""
+    from dataclasses import replace
+
+    from spintrack.filters.explorer.sun_earth_filter import SunEarthSettings
+    from spintrack.filters.explorer.sun_earth_model import SunEarthProcessNoise
+
+    noise = SunEarthProcessNoise()
     changes = {}
     if args.axis_noise is not None:
         changes["axis_arcsec_per_sqrt_h"] = float(args.axis_noise)
     if getattr(args, "rate_noise", None) is not None:
         changes["rate_deg_day_per_sqrt_day"] = float(args.rate_noise)
     if changes:
-        from dataclasses import replace
-
         noise = replace(noise, **changes)
     term = getattr(args, "terminator_sigma_ms", None)
     extra = {} if term is None else {"terminator_sigma_s": float(term) * 1e-3}   # default: config's
-    settings = sef.SunEarthSettings.from_config(config, kind=args.filter, process=noise, **extra)
+    return noise, SunEarthSettings.from_config(config, kind=args.filter, process=noise, **extra)
 
-    data = seo.read_sun_earth_tape(tape, config)
-    params0, cov0, info = initialise(data, config, layout, float(args.inflate))
-    print(f"spintrack: track: start at the epoch from {info['how']}", file=sys.stderr, flush=True)
-    rows = rows_of(data)
+
+def _stream_updates(free):
+    """``on_update(up, f)`` printing one JSON line per used row on standard output (``--stream``)."""
+    from spintrack.filters.explorer.sun_earth_model import KIND_NAMES
 
     out = sys.stdout
 
     def on_update(up, f):
-        if not args.stream or not up.used:
+        if not up.used:
             return
-        line = {"t": up.t, "row": up.row, "kind": sef.KIND_NAMES[up.kind], "channel": up.channel,
+        line = {"t": up.t, "row": up.row, "kind": KIND_NAMES[up.kind], "channel": up.channel,
                 "innovation": up.innovation, "nis": up.nis,
-                "state": {k: float(v) for k, v in zip(layout.free, f.x)},
-                "sigma": {k: float(math.sqrt(max(f.P[i, i], 0.0))) for i, k in enumerate(layout.free)}}
+                "state": {k: float(v) for k, v in zip(free, f.x)},
+                "sigma": {k: float(math.sqrt(max(f.P[i, i], 0.0))) for i, k in enumerate(free)}}
         out.write(json.dumps(line) + "\n")
         out.flush()
 
-    res = sef.track_rows(rows, layout.free, params0, cov0, settings, t0=0.0, smooth=args.smooth, on_update=on_update)
+    return on_update
 
-    errors = covs = None
-    if truth is not None:
-        errors, covs = sef.state_errors(res, sef.truth_from_params(layout, truth["parameters"]))
-    cons = sef.consistency(res, errors, covs)
+
+def solution_document(res, cons, tape, data, config, layout, args, noise, settings, info) -> dict:
+    """The ``spintrack-solution/1`` document of a :class:`spintrack.filters.explorer.sun_earth_filter.SunEarthResult`
+    (smoothed with ``--smooth``; module docstring): parameters with the configuration's slit angles,
+    every model parameter, covariance, final state, initialisation, process noise and measurement sigmas."""
+    from spintrack.filters.explorer.sun_earth_model import KIND_AMPLITUDE, KIND_EARTH
+    from spintrack.filters.io.solution import minimal_document
+
     use_smooth = args.smooth and res.smoothed_parameters is not None
     params = res.smoothed_parameters if use_smooth else res.parameters
     cov = res.smoothed_covariance if use_smooth else res.covariance
     sigma = res.sigma(smoothed=use_smooth)
     used = [u for u in res.updates if u.used]
-    y_time = np.array([u.innovation for u in used if u.kind != sef.KIND_AMPLITUDE])
+    y_time = np.array([u.innovation for u in used if u.kind != KIND_AMPLITUDE])
     counts = {}
     for u in used:
-        name = "Sun" if u.kind != sef.KIND_EARTH else ("Earth terminator" if u.channel == 1 else "Earth horizon")
-        name += " amplitude" if u.kind == sef.KIND_AMPLITUDE else ""
+        name = "Sun" if u.kind != KIND_EARTH else ("Earth terminator" if u.channel == 1 else "Earth horizon")
+        name += " amplitude" if u.kind == KIND_AMPLITUDE else ""
         counts[name] = counts.get(name, 0) + 1
     doc_params = dict(params)
     doc_params.update(config.slit_parameters())
@@ -222,8 +212,42 @@ def run(args, config, tape) -> int:
                                                                   "field_radius_deg_per_sqrt_day")}
     doc["measurement_sigma"] = {"sun_s": settings.sun_sigma_s, "earth_s": settings.earth_sigma_s,
                                 "terminator_s": settings.terminator_sigma(), "amplitude": settings.amplitude_sigma}
+    return doc
+
+
+def run(args, config, tape) -> int:
+    """``spintrack track`` for a ``[sensor] type = "sun-earth"`` configuration (module docstring).
+    ``tape``: a :class:`spintrack.filters.io.tape.Tape`, or None to read ``args.tape``."""
+    from spintrack.filters.explorer import sun_earth_filter as sef
+    from spintrack.filters.explorer import observations as seo
+    from spintrack.filters.io.solution import write_solution
+
+    if args.tape == "-" and tape is None:
+        raise UsageError("track: a sun-earth tape is read from a file, not standard input")
+    if getattr(args, "labels_from_truth", False):
+        raise UsageError("--labels-from-truth applies to slit-scanner tapes (sun/earth rows carry no labels)")
+    if tape is None:
+        from spintrack.filters.io.tape import read_tape
+
+        tape = read_tape(args.tape)
+    layout = _layout(args, config)
+    truth = read_truth(args.truth) if args.truth else None
+    noise, settings = _settings(args, config)
+
+    data = seo.read_sun_earth_tape(tape, config)
+    params0, cov0, info = initialise(data, config, layout, float(args.inflate))
+    print(f"spintrack: track: start at the epoch from {info['how']}", file=sys.stderr, flush=True)
+    rows = rows_of(data)
+    res = sef.track_rows(rows, layout.free, params0, cov0, settings, t0=0.0, smooth=args.smooth,
+                         on_update=_stream_updates(layout.free) if args.stream else None)
+
+    errors = covs = None
+    if truth is not None:
+        errors, covs = sef.state_errors(res, sef.truth_from_params(layout, truth["parameters"]))
+    cons = sef.consistency(res, errors, covs)
+    doc = solution_document(res, cons, tape, data, config, layout, args, noise, settings, info)
     write_solution(args.out, doc)
-    print(f"spintrack: track: {len(used)} updates of {len(rows)} rows ({res.n_rejected} gated), NIS mean "
+    print(f"spintrack: track: {doc['n_used']} updates of {len(rows)} rows ({res.n_rejected} gated), NIS mean "
           f"{cons['nis_mean']:.3f} (95 % {cons['nis_bounds95'][0]:.3f}-{cons['nis_bounds95'][1]:.3f})"
           + (f", NEES mean {cons['nees_mean']:.2f} (dim {cons['nees_dim']})" if "nees_mean" in cons else ""),
           file=sys.stderr)

@@ -24,7 +24,8 @@ both at once, transit by transit, in time order, with the state
 
 - *star* (a point source): the slit centre crosses the apparent direction,
   ``n_j(t) . S = 0`` (Chapter 3 eq. 4).  ``S`` is the catalogue direction
-  (proper motion to the date and annual parallax: :func:`astrometric_star_directions`)
+  (proper motion to the date and annual parallax:
+  :func:`spintrack.filters.navigation.star_directions.astrometric_star_directions`)
   aberrated by the observer's barycentric velocity ``v_E + v`` with skyfield's
   relativistic formula (:func:`skyfield.relativity.add_aberration`).  So a star
   transit depends on the orbit only through ``v``, by ``dS/dv = (I - S S^T)/c``
@@ -100,8 +101,11 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from spintrack.filters.estimation.consistency import mean_bounds95, nis_summary
-from spintrack.filters.scanner.sequential import ARCSEC_DEG, DRIFT_ARCSEC_PER_SQRT_H, RELINEARISE
 from spintrack.filters.estimation.kalman import joseph_update
+from spintrack.filters.navigation.orbit_transits import OrbitTransits
+from spintrack.filters.navigation.star_directions import C_KM_S, apparent_star_direction, earth_velocity_km_s
+from spintrack.filters.navigation.transit_kernels import ATT9, interp_rows, slit_rows
+from spintrack.filters.scanner.sequential import ARCSEC_DEG, DRIFT_ARCSEC_PER_SQRT_H, RELINEARISE
 
 __all__ = [
     "OrbitTransits",
@@ -109,83 +113,12 @@ __all__ = [
     "OrbitTrackResult",
     "track_orbit",
     "rts_smooth_transitions",
-    "apparent_star_direction",
-    "astrometric_star_directions",
-    "simulate_star_transits",
-    "transits_from_simulation",
     "ORBIT_NAMES",
 ]
 
 ORBIT_NAMES = ("x_km", "y_km", "z_km", "vx_km_s", "vy_km_s", "vz_km_s")
-ATT9 = ("xi1_deg", "xi2_deg", "s0_deg", "sdot_deg_s", "sddot_deg_s2", "sdddot_deg_s3",
-        "gamma_deg", "sigma_deg", "epsilon_deg")     # spintrack.models.orbit.measurements.ATTITUDE_KEYS
 SLIT_KEYS = ("gamma_deg", "sigma_deg", "epsilon_deg")
-C_KM_S = 299792.458
-AU_KM = 149597870.700
-STAR_DISTANCE_AU = 1e9        # any large distance: aberration of a direction
-CHUNK = 128
 GAP_PIECE_S = 1800.0          # process noise over a gap: pieces carried by Phi
-
-
-# ------------------------------------------------------------------ observations
-@dataclass
-class OrbitTransits:
-    """Labelled transits, one row per transit, sorted by ``tau_s`` on construction.
-
-    ``t``: measured time (s after the day's tape epoch); ``tau_s``: TDB s after
-    the orbit epoch at ``t``; ``slit`` 1..3; ``set_key`` data set; ``is_moon``:
-    Moon trailing-edge egress (else a star); ``direction`` (N, 3) catalogue
-    ICRS unit vector at the date (stars; ignored for the Moon); ``zeta_rad``
-    slit half-width; ``sigma_s`` timing sigma (s); ``set_attitude``: set_key ->
-    the set's given attitude (:data:`ATT9` keys, tape-epoch referred) used
-    to initialise it; ``source``: names; ``day``: labels.
-    """
-
-    t: np.ndarray
-    tau_s: np.ndarray
-    slit: np.ndarray
-    set_key: np.ndarray
-    is_moon: np.ndarray
-    direction: np.ndarray
-    zeta_rad: np.ndarray
-    sigma_s: np.ndarray
-    set_attitude: dict
-    source: np.ndarray | None = None
-    day: np.ndarray | None = None
-
-    def __post_init__(self):
-        self.tau_s = np.asarray(self.tau_s, dtype=np.float64).reshape(-1)
-        n = self.tau_s.size
-        order = np.argsort(self.tau_s, kind="stable")
-        self.tau_s = self.tau_s[order]
-        self.t = np.asarray(self.t, dtype=np.float64).reshape(n)[order]
-        self.slit = np.asarray(self.slit, dtype=np.int64).reshape(n)[order]
-        self.set_key = np.asarray(self.set_key, dtype=np.int64).reshape(n)[order]
-        self.is_moon = np.asarray(self.is_moon, dtype=bool).reshape(n)[order]
-        self.direction = np.asarray(self.direction, dtype=np.float64).reshape(n, 3)[order]
-        self.zeta_rad = np.broadcast_to(np.asarray(self.zeta_rad, dtype=np.float64), (n,))[order].copy()
-        self.sigma_s = np.broadcast_to(np.asarray(self.sigma_s, dtype=np.float64), (n,))[order].copy()
-        self.source = (np.where(self.is_moon, "Moon", "star") if self.source is None
-                       else np.asarray(self.source).astype(str).reshape(n)[order])
-        self.day = np.full(n, "") if self.day is None else np.asarray(self.day).astype(str).reshape(n)[order]
-        if n and not np.isin(self.slit, (1, 2, 3)).all():
-            raise ValueError("OrbitTransits.slit must be 1, 2 or 3")
-        missing = set(np.unique(self.set_key).tolist()) - set(int(k) for k in self.set_attitude)
-        if missing:
-            raise ValueError(f"OrbitTransits: no given attitude for set(s) {sorted(missing)[:5]}")
-        # sets must be contiguous in time (the azimuth chain is per set)
-        change = np.flatnonzero(np.diff(self.set_key) != 0)
-        if np.unique(self.set_key).size != change.size + (1 if n else 0):
-            raise ValueError("OrbitTransits: the transits of a data set must be contiguous in time")
-
-    def __len__(self):
-        return self.tau_s.size
-
-    def select(self, mask) -> "OrbitTransits":
-        m = np.asarray(mask)
-        return OrbitTransits(self.t[m], self.tau_s[m], self.slit[m], self.set_key[m], self.is_moon[m],
-                             self.direction[m], self.zeta_rad[m], self.sigma_s[m], self.set_attitude,
-                             self.source[m], self.day[m])
 
 
 @dataclass(frozen=True)
@@ -255,95 +188,6 @@ class OrbitTrackResult:
         return np.sqrt(np.stack([P[:, i, i] for i in range(3)], axis=1))
 
 
-# ------------------------------------------------------------------ jax kernels (compiled once)
-_KERNELS = {}
-
-
-def _kernels():
-    if _KERNELS:
-        return _KERNELS
-    from spintrack.models.jaxconfig import jax
-    from spintrack.models.orbit.integrate import interpolate_state, interpolate_stm
-    from spintrack.models.orbit.measurements import slit_normal
-
-    def g_row(att, t, S, slit):
-        def g(a, tt):
-            return slit_normal(a, tt, slit) @ S
-        val, (ga, gt) = jax.value_and_grad(g, argnums=(0, 1))(att, t)
-        return val, gt, ga, slit_normal(att, t, slit)
-
-    def interp_row(traj, t):
-        return interpolate_state(traj, t), interpolate_stm(traj, t)
-
-    _KERNELS["g"] = jax.jit(jax.vmap(g_row))
-    _KERNELS["interp"] = jax.jit(jax.vmap(interp_row, in_axes=(None, 0)))
-    return _KERNELS
-
-
-def _chunked(fn, arrays, extra=()):
-    from spintrack.models.sensors.base import pad_rows
-
-    n = arrays[0].shape[0]
-    outs = []
-    for start in range(0, max(n, 1), CHUNK):
-        part = [pad_rows(a[start:start + CHUNK], CHUNK) for a in arrays]
-        outs.append([np.asarray(o) for o in fn(*extra, *part)])
-    return tuple(np.concatenate([o[k] for o in outs])[:n] for k in range(len(outs[0])))
-
-
-def _slit_rows(att, t_rel, S, slit_index):
-    """(g, dg/dt, dg/datt (N, 9), n (N, 3)) of n_j(t) . S per row (jax autodiff)."""
-    return _chunked(_kernels()["g"], (np.asarray(att, float), np.asarray(t_rel, float), np.asarray(S, float),
-                                      np.asarray(slit_index, np.int64)))
-
-
-def _interp_rows(traj, tau):
-    return _chunked(_kernels()["interp"], (np.asarray(tau, float),), extra=(traj,))
-
-
-# ------------------------------------------------------------------ star directions
-def _earth_velocity_km_s(epoch, tau_s):
-    """Barycentric velocity of the Earth (DE421, km/s) at TDB ``tau_s`` after ``epoch``: (N, 3)."""
-    from spintrack.models.ephemeris import ephemeris
-    from spintrack.models.timescales import timescale
-
-    tau_s = np.atleast_1d(np.asarray(tau_s, dtype=float))
-    times = timescale().tdb_jd(epoch.whole, epoch.tdb_fraction + tau_s / 86400.0)
-    return np.asarray(ephemeris()["earth"].at(times).velocity.km_per_s, dtype=np.float64).T.reshape(-1, 3)
-
-
-def astrometric_star_directions(catalog, epoch, tau_s):
-    """(N, 3) geocentric astrometric ICRS unit vectors of ``catalog``'s stars at TDB ``tau_s`` after
-    ``epoch``: proper motion to the date (:meth:`spintrack.models.catalog.StarCatalog.directions_icrs`) and the
-    annual parallax of the Earth's barycentric position (DE421; up to 0.75 arcsec for the nearest
-    bright stars).  The spacecraft's 42,000 km from the geocentre adds < 0.3 mas: neglected."""
-    from spintrack.models.ephemeris import ephemeris
-    from spintrack.models.timescales import timescale
-
-    tau = float(tau_s)
-    u = catalog.directions_icrs(float(epoch.tt) + tau / 86400.0)
-    t = timescale().tdb_jd(epoch.whole, epoch.tdb_fraction + tau / 86400.0)
-    earth_au = np.asarray(ephemeris()["earth"].at(t).position.au, dtype=np.float64).reshape(3)
-    plx = np.asarray(catalog.parallax_mas, dtype=float) * (np.pi / 180.0 / 3.6e6)
-    dist_au = np.where(plx > 0, 1.0 / np.where(plx > 0, plx, 1.0), np.inf)
-    p = np.where(np.isfinite(dist_au)[:, None], u * np.where(np.isfinite(dist_au), dist_au, 0.0)[:, None]
-                 - earth_au, u)
-    return p / np.linalg.norm(p, axis=1, keepdims=True)
-
-
-def apparent_star_direction(u_icrs, observer_velocity_km_s):
-    """Aberrated unit vectors (N, 3) of catalogue directions ``u_icrs`` (N, 3) for an observer moving
-    at ``observer_velocity_km_s`` (N, 3; barycentric, the Earth's plus the spacecraft's): skyfield's
-    relativistic formula (:func:`skyfield.relativity.add_aberration`) on a distant point."""
-    from skyfield.relativity import add_aberration
-
-    u = np.atleast_2d(np.asarray(u_icrs, dtype=float))
-    v = np.atleast_2d(np.asarray(observer_velocity_km_s, dtype=float)) * 86400.0 / AU_KM   # AU/day
-    p = (u * STAR_DISTANCE_AU).T.copy()
-    add_aberration(p, v.T.copy(), STAR_DISTANCE_AU * AU_KM / C_KM_S / 86400.0)
-    return (p / np.linalg.norm(p, axis=0)).T
-
-
 # ------------------------------------------------------------------ layout
 class _Layout:
     def __init__(self, settings: OrbitFilterSettings):
@@ -395,7 +239,7 @@ class _Reference:
         self.node_stm = np.asarray(self.traj.stm)
 
     def at(self, tau):
-        X, Phi = _interp_rows(self.traj, tau)
+        X, Phi = interp_rows(self.traj, tau)
         return X, Phi
 
     def gap_noise(self, q, tau_a, Phi_a, tau_b, Phi_b):
@@ -480,19 +324,15 @@ def track_orbit(observations: OrbitTransits, x0, P0, epoch, *, force_model=None,
 def _track_pass(obs, x0, P0, epoch, force_model, tables, st, lay, step_s, n_steps, attitude_covariance, lin):
     """One filter pass; ``lin``: None (linearise at the running estimate) or the previous pass's
     smoothed states (``x`` per update, ``x_epoch``) to linearise about."""
-    q_orb = st.accel_noise_km_s2_sqrt_s ** 2
-    qa = (st.axis_arcsec_per_sqrt_h * ARCSEC_DEG) ** 2 / 3600.0
-    qs = (st.slit_arcsec_per_sqrt_h * ARCSEC_DEG) ** 2 / 3600.0
-    set_sig = dict(st.set_prior_sigma)
+    x, P = _initial_state(obs, x0, P0, st, lay, attitude_covariance)
+    return _Pass(obs, epoch, force_model, tables, st, lay, step_s, n_steps, lin).run(x, P)
 
-    N, n = len(obs), lay.n
-    hist = {k: np.zeros((N, n)) for k in ("x_prior", "x_post")}
-    hist.update({k: np.zeros((N, n, n)) for k in ("P_prior", "P_post", "F")})
-    innov, S_hist, nis = np.zeros(N), np.zeros(N), np.zeros(N)
-    H_hist = np.zeros((N, n))
 
-    # state at the epoch
+def _initial_state(obs, x0, P0, st, lay, attitude_covariance):
+    """State and covariance at the epoch: the orbit prior, the first data set's given attitude with the
+    settings' axis and slit sigmas (or ``attitude_covariance`` over the attitude state)."""
     first_given = obs.set_attitude[int(obs.set_key[0])]
+    n = lay.n
     x = np.zeros(n)
     x[:6] = np.asarray(x0, dtype=float)
     P = np.zeros((n, n))
@@ -505,120 +345,175 @@ def _track_pass(obs, x0, P0, epoch, force_model, tables, st, lay, step_s, n_step
         P[i, i] = st.slit_prior_sigma_deg ** 2
     if attitude_covariance is not None and lay.att:
         P[6:, 6:] = np.asarray(attitude_covariance, dtype=float)
-    tau_prev = 0.0
-    ref = None
-    X_prev, Phi_prev = None, None
-    n_relin = n_refs = 0
-    attitude_by_set = {}
+    return x, P
 
-    # contiguous data sets
-    bounds = np.concatenate([[0], np.flatnonzero(np.diff(obs.set_key) != 0) + 1, [N]])
-    for b in range(bounds.size - 1):
-        i0, i1 = int(bounds[b]), int(bounds[b + 1])
+
+class _Pass:
+    """The state of one pass over the transits in time order: the estimate ``x, P``, the current
+    reference trajectory, the last update's time and point on it (``tau_prev``, ``X_prev``,
+    ``Phi_prev``) and the per-update histories. Data sets are filtered one after the other
+    (:meth:`_filter_set`); inside a set the rows are linearised in one batch and re-linearised
+    when the estimate leaves the linearisation point (module docstring)."""
+
+    def __init__(self, obs, epoch, force_model, tables, st, lay, step_s, n_steps, lin):
+        self.obs, self.epoch, self.force_model, self.tables = obs, epoch, force_model, tables
+        self.st, self.lay, self.step_s, self.n_steps, self.lin = st, lay, step_s, n_steps, lin
+        self.q_orb = st.accel_noise_km_s2_sqrt_s ** 2
+        self.qa = (st.axis_arcsec_per_sqrt_h * ARCSEC_DEG) ** 2 / 3600.0
+        self.qs = (st.slit_arcsec_per_sqrt_h * ARCSEC_DEG) ** 2 / 3600.0
+        self.set_sig = dict(st.set_prior_sigma)
+        N, n = len(obs), lay.n
+        self.hist = {k: np.zeros((N, n)) for k in ("x_prior", "x_post", "H")}
+        self.hist.update({k: np.zeros((N, n, n)) for k in ("P_prior", "P_post", "F")})
+        self.hist.update({k: np.zeros(N) for k in ("innovation", "S", "nis")})
+        self.x = self.P = None
+        self.tau_prev = 0.0
+        self.ref = None
+        self.X_prev, self.Phi_prev = None, None
+        self.n_relin = self.n_refs = 0
+        self.epoch_base = None
+        self.attitude_by_set = {}
+
+    def run(self, x, P) -> OrbitTrackResult:
+        """Filter every data set (contiguous in time) from ``x, P`` at the epoch."""
+        self.x, self.P = x, P
+        obs = self.obs
+        bounds = np.concatenate([[0], np.flatnonzero(np.diff(obs.set_key) != 0) + 1, [len(obs)]])
+        for b in range(bounds.size - 1):
+            self._filter_set(int(bounds[b]), int(bounds[b + 1]))
+        h = self.hist
+        return OrbitTrackResult(
+            names=self.lay.names, tau_s=obs.tau_s.copy(), set_key=obs.set_key.copy(), is_moon=obs.is_moon.copy(),
+            slit=obs.slit.copy(), source=obs.source.copy(), innovation_s=h["innovation"], S_s2=h["S"], nis=h["nis"],
+            x_prior=h["x_prior"], P_prior=h["P_prior"], x_post=h["x_post"], P_post=h["P_post"],
+            transition=h["F"], H=h["H"], final_state=self.x[:6].copy(), final_covariance=self.P[:6, :6].copy(),
+            final_tau_s=float(obs.tau_s[-1]), consistency={}, relinearisations=self.n_relin, references=self.n_refs,
+            attitude_by_set=self.attitude_by_set, epoch_base=self.epoch_base)
+
+    def _filter_set(self, i0, i1):
+        """Rows ``i0..i1-1`` (one data set): its azimuth chain re-initialised at its first row from the
+        set's given attitude, linearised in batches until every row is used."""
+        obs, lay = self.obs, self.lay
         key = int(obs.set_key[i0])
         given = obs.set_attitude[key]
         t_ref = float(obs.t[i0])
         chain = _set_chain(given, t_ref)
         att9_fixed = np.array([float(given.get(k, 0.0)) for k in ATT9])
         att9_fixed[2:6] = chain
-        new_set = True
         j = i0
         while j < i1:
-            # ---- (re)linearise rows j..i1-1 of this set
-            gap = float(obs.tau_s[j]) - tau_prev
-            need_ref = ref is None or gap > st.rereference_gap_s
-            if not need_ref and X_prev is not None and lin is None:
-                need_ref = np.linalg.norm(x[:3] - X_prev[:3]) > st.reference_tolerance_km
-            if need_ref:
-                if lin is None:
-                    base = x[:6].copy()
-                else:
-                    base = np.array(lin["x_epoch"] if j == 0 else lin["x"][j - 1][:6], dtype=float)
-                if j == 0:
-                    epoch_base = base.copy()
-                ref = _Reference(force_model, tau_prev, base, step_s, n_steps)
-                X_prev, Phi_prev = base.copy(), np.eye(6)
-                n_refs += 1
-            rows = np.arange(j, i1)
-            X_rows, Phi_rows = ref.at(obs.tau_s[rows])
-            # attitude linearisation point: the state (at a set's first row, its chain re-initialised)
-            a_lin = att9_fixed.copy()
-            if lay.att:
-                a_state = x[6:].copy() if lin is None else np.array(lin["x"][j][6:], dtype=float)
-                if new_set and lin is None:
-                    for ii, value in zip(lay.i_chain, chain[:2]):
-                        a_state[ii - 6] = value
-                a_lin[lay.col9] = a_state
-            tc, Hx, Ha = _linearise(obs, rows, a_lin, lay.col9, t_ref, X_rows, Phi_rows, ref, tables, epoch)
-            att_lin_state = a_lin[lay.col9] if lay.att else np.zeros(0)
-            # ---- sequential updates
-            moved = False
-            for r_i, k in enumerate(rows):
-                tau = float(obs.tau_s[k])
-                # transition from the previous update (or the epoch) to tau
-                F = np.eye(n)
-                Q = np.zeros((n, n))
-                Phi_k = Phi_rows[r_i]
-                Fo = Phi_k @ np.linalg.inv(Phi_prev)
-                F[:6, :6] = Fo
-                Q[:6, :6] = ref.gap_noise(q_orb, tau_prev, Phi_prev, tau, Phi_k) if q_orb > 0 else 0.0
-                dt = tau - tau_prev
-                x_new = x.copy()
-                x_new[:6] = X_rows[r_i] + Fo @ (x[:6] - X_prev)
-                for i in lay.i_axis:
-                    Q[i, i] = qa * dt
-                for i in lay.i_slit:
-                    Q[i, i] = qs * dt
-                if new_set and lay.i_chain:
-                    ic = lay.i_chain
-                    F[np.ix_(ic, range(n))] = 0.0
-                    x_new[ic[0]] = chain[0]
-                    x_new[ic[1]] = chain[1]
-                    Q[ic[0], ic[0]] = set_sig["s0_deg"] ** 2
-                    Q[ic[1], ic[1]] = set_sig["sdot_deg_s"] ** 2
-                new_set = False
-                Pp = F @ P @ F.T + Q
-                Pp = 0.5 * (Pp + Pp.T)
-                x = x_new
-                hist["x_prior"][k], hist["P_prior"][k], hist["F"][k] = x, Pp, F
-                # measurement
-                H = np.zeros(n)
-                H[:6] = Hx[r_i]
-                pred = tc[r_i] + Hx[r_i] @ (x[:6] - X_rows[r_i])
-                if lay.att:
-                    H[6:] = Ha[r_i]
-                    pred += Ha[r_i] @ (x[6:] - att_lin_state)
-                y = float(obs.t[k] - t_ref - pred)
-                R = float(obs.sigma_s[k]) ** 2
-                S = float(H @ Pp @ H) + R
-                x, P = joseph_update(x, Pp, H, y, S, R)
-                innov[k], S_hist[k], nis[k] = y, S, y * y / S
-                H_hist[k] = H
-                hist["x_post"][k], hist["P_post"][k] = x, P
-                tau_prev, X_prev, Phi_prev = tau, X_rows[r_i], Phi_k
-                j = k + 1
-                # relinearise the rest of the set when the state has left the linearisation point
-                if j < i1 and lin is None:
-                    far_att = lay.att and np.any(np.abs(x[6:] - att_lin_state) > lay.tol)
-                    far_orb = np.linalg.norm(x[:3] - X_prev[:3]) > st.reference_tolerance_km
-                    if far_att or far_orb:
-                        moved = True
-                        n_relin += 1
-                        break
-            if not moved:
-                j = i1
+            self._ensure_reference(j)
+            j = self._filter_rows(j, i1, att9_fixed, chain, t_ref, new_set=j == i0)
         if lay.att:
-            attitude_by_set[key] = dict(zip(lay.att, x[6:].tolist()), t_ref_s=t_ref)
+            self.attitude_by_set[key] = dict(zip(lay.att, self.x[6:].tolist()), t_ref_s=t_ref)
 
-    res = OrbitTrackResult(
-        names=lay.names, tau_s=obs.tau_s.copy(), set_key=obs.set_key.copy(), is_moon=obs.is_moon.copy(),
-        slit=obs.slit.copy(), source=obs.source.copy(), innovation_s=innov, S_s2=S_hist, nis=nis,
-        x_prior=hist["x_prior"], P_prior=hist["P_prior"], x_post=hist["x_post"], P_post=hist["P_post"],
-        transition=hist["F"], H=H_hist, final_state=x[:6].copy(), final_covariance=P[:6, :6].copy(),
-        final_tau_s=float(obs.tau_s[-1]), consistency={}, relinearisations=n_relin, references=n_refs,
-        attitude_by_set=attitude_by_set)
-    res.epoch_base = epoch_base
-    return res
+    def _ensure_reference(self, j):
+        """A new reference trajectory from the last update (or the epoch) before row ``j`` when there is
+        none, after a gap longer than ``rereference_gap_s``, or when the estimate has left it."""
+        st, lin = self.st, self.lin
+        gap = float(self.obs.tau_s[j]) - self.tau_prev
+        need_ref = self.ref is None or gap > st.rereference_gap_s
+        if not need_ref and self.X_prev is not None and lin is None:
+            need_ref = np.linalg.norm(self.x[:3] - self.X_prev[:3]) > st.reference_tolerance_km
+        if not need_ref:
+            return
+        if lin is None:
+            base = self.x[:6].copy()
+        else:
+            base = np.array(lin["x_epoch"] if j == 0 else lin["x"][j - 1][:6], dtype=float)
+        if j == 0:
+            self.epoch_base = base.copy()
+        self.ref = _Reference(self.force_model, self.tau_prev, base, self.step_s, self.n_steps)
+        self.X_prev, self.Phi_prev = base.copy(), np.eye(6)
+        self.n_refs += 1
+
+    def _attitude_point(self, j, att9_fixed, chain, new_set):
+        """The attitude (att9) to linearise rows ``j..`` at: the state's (the previous pass's smoothed
+        state with ``lin``), the azimuth chain re-initialised at a set's first row."""
+        lay, lin = self.lay, self.lin
+        a_lin = att9_fixed.copy()
+        if lay.att:
+            a_state = self.x[6:].copy() if lin is None else np.array(lin["x"][j][6:], dtype=float)
+            if new_set and lin is None:
+                for ii, value in zip(lay.i_chain, chain[:2]):
+                    a_state[ii - 6] = value
+            a_lin[lay.col9] = a_state
+        return a_lin
+
+    def _filter_rows(self, j, i1, att9_fixed, chain, t_ref, new_set):
+        """Linearise rows ``j..i1-1`` once and update with them in turn; returns the first row not used
+        (``i1``, or earlier when the estimate left the linearisation point)."""
+        obs, lay = self.obs, self.lay
+        rows = np.arange(j, i1)
+        X_rows, Phi_rows = self.ref.at(obs.tau_s[rows])
+        a_lin = self._attitude_point(j, att9_fixed, chain, new_set)
+        tc, Hx, Ha = _linearise(obs, rows, a_lin, lay.col9, t_ref, X_rows, Phi_rows, self.ref, self.tables,
+                                self.epoch)
+        att_lin_state = a_lin[lay.col9] if lay.att else np.zeros(0)
+        for r_i, k in enumerate(rows):
+            self._predict(k, X_rows[r_i], Phi_rows[r_i], chain if new_set else None)
+            new_set = False
+            H = np.zeros(lay.n)
+            H[:6] = Hx[r_i]
+            pred = tc[r_i] + Hx[r_i] @ (self.x[:6] - X_rows[r_i])
+            if lay.att:
+                H[6:] = Ha[r_i]
+                pred += Ha[r_i] @ (self.x[6:] - att_lin_state)
+            self._update(k, H, float(obs.t[k] - t_ref - pred))
+            self.tau_prev, self.X_prev, self.Phi_prev = float(obs.tau_s[k]), X_rows[r_i], Phi_rows[r_i]
+            # relinearise the rest of the set when the state has left the linearisation point
+            if k + 1 < i1 and self.lin is None and self._left_linearisation(att_lin_state):
+                self.n_relin += 1
+                return k + 1
+        return i1
+
+    def _predict(self, k, X_k, Phi_k, chain):
+        """Prior at row ``k``: the orbit carried along the reference (``X_k``, ``Phi_k`` there) with the
+        white-acceleration noise, the attitude random walks; with ``chain`` (a set's first row) the
+        azimuth and rate re-initialised to it with the set prior (a zero block of the transition)."""
+        lay, n = self.lay, self.lay.n
+        tau = float(self.obs.tau_s[k])
+        F = np.eye(n)
+        Q = np.zeros((n, n))
+        Fo = Phi_k @ np.linalg.inv(self.Phi_prev)
+        F[:6, :6] = Fo
+        Q[:6, :6] = self.ref.gap_noise(self.q_orb, self.tau_prev, self.Phi_prev, tau, Phi_k) if self.q_orb > 0 else 0.0
+        dt = tau - self.tau_prev
+        x_new = self.x.copy()
+        x_new[:6] = X_k + Fo @ (self.x[:6] - self.X_prev)
+        for i in lay.i_axis:
+            Q[i, i] = self.qa * dt
+        for i in lay.i_slit:
+            Q[i, i] = self.qs * dt
+        if chain is not None and lay.i_chain:
+            ic = lay.i_chain
+            F[np.ix_(ic, range(n))] = 0.0
+            x_new[ic[0]] = chain[0]
+            x_new[ic[1]] = chain[1]
+            Q[ic[0], ic[0]] = self.set_sig["s0_deg"] ** 2
+            Q[ic[1], ic[1]] = self.set_sig["sdot_deg_s"] ** 2
+        Pp = F @ self.P @ F.T + Q
+        self.x, self.P = x_new, 0.5 * (Pp + Pp.T)
+        h = self.hist
+        h["x_prior"][k], h["P_prior"][k], h["F"][k] = self.x, self.P, F
+
+    def _update(self, k, H, y):
+        """Joseph update with row ``k``'s innovation ``y`` (s) and measurement row ``H``."""
+        R = float(self.obs.sigma_s[k]) ** 2
+        S = float(H @ self.P @ H) + R
+        self.x, self.P = joseph_update(self.x, self.P, H, y, S, R)
+        h = self.hist
+        h["innovation"][k], h["S"][k], h["nis"][k] = y, S, y * y / S
+        h["H"][k] = H
+        h["x_post"][k], h["P_post"][k] = self.x, self.P
+
+    def _left_linearisation(self, att_lin_state) -> bool:
+        """The attitude has moved from its linearisation point by more than RELINEARISE, or the
+        position from the reference by more than ``reference_tolerance_km``."""
+        lay = self.lay
+        far_att = lay.att and np.any(np.abs(self.x[6:] - att_lin_state) > lay.tol)
+        far_orb = np.linalg.norm(self.x[:3] - self.X_prev[:3]) > self.st.reference_tolerance_km
+        return bool(far_att or far_orb)
 
 
 def _nis_part(v):
@@ -629,7 +524,7 @@ def _nis_part(v):
 def _errors(truth, tau, xs):
     from spintrack.filters.navigation.differential_correction import rsw_basis
 
-    Xt, _ = _interp_rows(truth, tau) if truth.stm is not None else (_states(truth, tau), None)
+    Xt, _ = interp_rows(truth, tau) if truth.stm is not None else (_states(truth, tau), None)
     d = Xt[:, :3] - np.asarray(xs)[:, :3]
     rsw = np.stack([rsw_basis(Xt[i]) @ d[i] for i in range(d.shape[0])])
     return d, rsw
@@ -656,11 +551,11 @@ def _linearise(obs, rows, a_lin, col9, t_ref, X_rows, Phi_rows, ref, tables, epo
     att = np.tile(a_lin, (n, 1))
     if (~moon).any():
         s = np.flatnonzero(~moon)
-        v_obs = _earth_velocity_km_s(epoch, obs.tau_s[rows[s]]) + X_rows[s, 3:]
+        v_obs = earth_velocity_km_s(epoch, obs.tau_s[rows[s]]) + X_rows[s, 3:]
         S = apparent_star_direction(obs.direction[rows[s]], v_obs)
         dt = np.zeros(s.size)
         for _ in range(2):                       # Newton from the measured time
-            g, gt, ga, nrm = _slit_rows(att[s], t_rel[s] + dt, S, obs.slit[rows[s]] - 1)
+            g, gt, ga, nrm = slit_rows(att[s], t_rel[s] + dt, S, obs.slit[rows[s]] - 1)
             dt = dt - g / gt
         tc[s] = t_rel[s] + dt
         Ga[s] = -ga / gt[:, None]
@@ -679,7 +574,7 @@ def _linearise(obs, rows, a_lin, col9, t_ref, X_rows, Phi_rows, ref, tables, epo
             xr = X_rows[i]
             u, _ = M.moon_apparent_jit(tables, float(tau_c[r]), jnp.asarray(xr[:3]), jnp.asarray(xr[3:]))
             dirs[r] = np.asarray(u)
-        _, _, ga, _ = _slit_rows(att[m], t_c, dirs, obs.slit[rows[m]] - 1)
+        _, _, ga, _ = slit_rows(att[m], t_c, dirs, obs.slit[rows[m]] - 1)
         Ga[m] = -ga / hdot[:, None]
     return tc, Hx, Ga[:, col9]
 
@@ -692,111 +587,3 @@ def rts_smooth_transitions(F, x_prior, P_prior, x_post, P_post) -> dict:
     out = rts_recursion(lambda k: F[k + 1], x_prior, P_prior, x_post, P_post)
     return {"x": np.array(out["x"]), "P": np.array(out["P"])}
 
-
-# ------------------------------------------------------------------ simulated star transits
-def simulate_star_transits(sim, seed: int, sigma_us: float = 30.0, magnitude_limit: float = 3.5,
-                           detection=None, moon_blank_halfwidth_deg: float = 25.0, sensor=None) -> dict:
-    """Star transits for the data sets of a :class:`spintrack.models.orbit.simulate_nav.NavSimulation`.
-
-    Each set spans its Moon transits (+- a quarter spin period) with the set's true attitude;
-    stars of the Hipparcos catalogue (``magnitude_limit`` in V) near the scanner's field, the
-    catalogue direction at the date aberrated by ``v_E + v`` of the true orbit
-    (:func:`apparent_star_direction`), transits from :meth:`SlitScanner.predict_transits`, refined by
-    Newton on ``n_j(t) . S(tau) = 0`` with ``S`` at each transit's own time (so that the filter's
-    measurement model holds to < 1e-12 s); detected with the simulator's
-    :class:`spintrack.models.simulator.DetectionModel` and blanked within ``moon_blank_halfwidth_deg`` of the
-    Moon's spin azimuth (Chapter 4 I.B: the Moon floods the detector); Gaussian noise ``sigma_us``.
-    Returns a dict of row arrays (``t``, ``t_true``, ``tau_s``, ``slit``, ``set_key``, ``direction``,
-    ``source``, ``sigma_s``)."""
-    from spintrack.models import catalog as catalog_mod
-    from spintrack.models.attitude import FixedAxis
-    from spintrack.models.frames import H_matrix
-    from spintrack.models.jaxconfig import jnp
-    from spintrack.models.orbit import measurements as M
-    from spintrack.models.orbit.simulate_nav import tdb_seconds_after
-    from spintrack.models.sensors.slit_scanner import SlitScanner
-    from spintrack.models.simulator import DetectionModel
-    from spintrack.models.timescales import time_from_utc
-
-    rng = np.random.default_rng(seed)
-    sensor = sensor or SlitScanner()
-    detection = detection or DetectionModel()
-    epoch = time_from_utc(sim.orbit_epoch_utc)
-    stars = catalog_mod.load_bright_stars(magnitude_limit)
-    out = {k: [] for k in ("t", "t_true", "tau_s", "slit", "set_key", "direction", "source")}
-    Xall, _ = _interp_rows(sim.truth_trajectory, sim.tau_s)
-    for key in np.unique(sim.set_key):
-        m = sim.set_key == key
-        params = sim.attitude_true[int(key)]
-        date = str(sim.date[m][0])
-        period = 360.0 / float(params["sdot_deg_s"])
-        t0, t1 = float(sim.t[m].min()) - 0.25 * period, float(sim.t[m].max()) + 0.25 * period
-        tmid = 0.5 * (t0 + t1)
-        tau_mid = float(tdb_seconds_after(epoch, time_from_utc(sim.tape_epoch[date], tmid)))
-        x_mid, _ = _interp_rows(sim.truth_trajectory, np.array([tau_mid]))
-        x_mid = x_mid[0]
-        axis = np.asarray(FixedAxis.spin_axis(params))
-        u_all = astrometric_star_directions(stars, epoch, tau_mid)
-        zen = np.degrees(np.arccos(np.clip(u_all @ axis, -1, 1)))
-        band = np.flatnonzero(np.abs(zen - sensor.field_centre_zenith_deg(float(params["sigma_deg"])))
-                              <= sensor.field_halfwidth_deg + 2.0)
-        if band.size == 0:
-            continue
-        u = u_all[band]
-        S_mid = apparent_star_direction(u, _earth_velocity_km_s(epoch, [tau_mid]) + x_mid[3:])
-        tr = sensor.predict_transits(params, S_mid, t0, t1)
-        if tr["t"].size == 0:
-            continue
-        # Moon blanking in spin azimuth
-        Hm = np.asarray(H_matrix(float(params["xi1_deg"]), float(params["xi2_deg"])))
-        mu, _ = M.moon_apparent_jit(sim.tables, tau_mid, jnp.asarray(x_mid[:3]), jnp.asarray(x_mid[3:]))
-        az = lambda d: np.degrees(np.arctan2(*(np.atleast_2d(d) @ Hm.T)[:, [1, 0]].T))  # noqa: E731
-        blank = np.abs((az(S_mid) - az(np.asarray(mu)) + 180.0) % 360.0 - 180.0) < moon_blank_halfwidth_deg
-        p = detection.probability(stars.instrument_mag[band][tr["source"]], tr["off_axis_deg"])
-        p = np.where(blank[tr["source"]], 0.0, p)
-        keep = rng.random(p.size) < p
-        if not keep.any():
-            continue
-        t_pred, src, slit = tr["t"][keep], tr["source"][keep], tr["slit"][keep]
-        tau = tdb_seconds_after(epoch, time_from_utc(sim.tape_epoch[date], t_pred))
-        X, _ = _interp_rows(sim.truth_trajectory, tau)
-        S = apparent_star_direction(u[src], _earth_velocity_km_s(epoch, tau) + X[:, 3:])
-        att = np.tile([float(params.get(k, 0.0)) for k in ATT9], (t_pred.size, 1))
-        t_true = t_pred.copy()
-        for _ in range(3):
-            g, gt, _, _ = _slit_rows(att, t_true, S, slit - 1)
-            t_true = t_true - g / gt
-        noise = rng.normal(0.0, sigma_us * 1e-6, t_true.size)
-        out["t"].append(t_true + noise)
-        out["t_true"].append(t_true)
-        out["tau_s"].append(tau + (t_true - t_pred) + noise)
-        out["slit"].append(slit)
-        out["set_key"].append(np.full(t_true.size, int(key)))
-        out["direction"].append(u[src])
-        out["source"].extend([f"HIP {int(h)}" for h in stars.hip[band][src]])
-    cat = {k: (np.concatenate(v) if k != "source" else np.asarray(v, dtype=str)) for k, v in out.items()}
-    cat["sigma_s"] = np.full(cat["t"].size, sigma_us * 1e-6)
-    return cat
-
-
-def transits_from_simulation(sim, stars: dict | None = None, attitude: str = "given", moon_sigma_us: float = 5.0,
-                             moon_t=None) -> OrbitTransits:
-    """:class:`OrbitTransits` from a Moon-navigation simulation (its egress transits, times ``moon_t``
-    if given, e.g. with added noise) and the star rows of :func:`simulate_star_transits`."""
-    given = sim.attitude_given if attitude == "given" else sim.attitude_true
-    mt = np.asarray(sim.t if moon_t is None else moon_t, dtype=float)
-    n_m = mt.size
-    parts = dict(t=[mt], tau_s=[sim.tau_s + (mt - sim.t)], slit=[sim.slit], set_key=[sim.set_key],
-                 is_moon=[np.ones(n_m, bool)], direction=[np.zeros((n_m, 3))], zeta_rad=[sim.zeta_rad],
-                 sigma_s=[np.full(n_m, moon_sigma_us * 1e-6)], source=[np.full(n_m, "Moon")], day=[sim.date])
-    if stars is not None and stars["t"].size:
-        n_s = stars["t"].size
-        day_of = {int(k): d for k, d in zip(sim.set_key, sim.date)}
-        for k, v in (("t", stars["t"]), ("tau_s", stars["tau_s"]), ("slit", stars["slit"]),
-                     ("set_key", stars["set_key"]), ("is_moon", np.zeros(n_s, bool)),
-                     ("direction", stars["direction"]), ("zeta_rad", np.zeros(n_s)), ("sigma_s", stars["sigma_s"]),
-                     ("source", stars["source"]), ("day", np.array([day_of[int(k)] for k in stars["set_key"]]))):
-            parts[k].append(v)
-    c = {k: np.concatenate(v) for k, v in parts.items()}
-    return OrbitTransits(c["t"], c["tau_s"], c["slit"], c["set_key"], c["is_moon"], c["direction"], c["zeta_rad"],
-                         c["sigma_s"], {int(k): dict(v) for k, v in given.items()}, c["source"], c["day"])

@@ -48,13 +48,15 @@ def _row(label, res, elapsed, sigma_note=True):
 def bench_orbit_filter():
     from spintrack.filters.navigation import differential_correction as N
     from spintrack.filters.navigation import orbit_filter as OF
+    from spintrack.filters.navigation import orbit_transits as OT
+    from spintrack.filters.navigation.transit_kernels import interp_rows
     from spintrack.models.orbit import simulate_nav as S
     from spintrack.models.timescales import time_from_utc
 
     rows = []
     t0 = time.perf_counter()
     sim = S.simulate_moon_navigation(S.NavScenario(sigma_us=0.0), 2024)
-    stars = OF.simulate_star_transits(sim, 5, sigma_us=30.0, magnitude_limit=3.0)
+    stars = OT.simulate_star_transits(sim, 5, sigma_us=30.0, magnitude_limit=3.0)
     rows.append(("Simulate the 8-day arc: Moon egress + star transits", f"{time.perf_counter() - t0:.1f} s",
                  f"{len(sim)} Moon, {stars['t'].size} star transits, {len(sim.attitude_true)} data sets", "-"))
     epoch = time_from_utc(sim.orbit_epoch_utc)
@@ -62,7 +64,7 @@ def bench_orbit_filter():
     moon_t = sim.t + rng.normal(0.0, 5e-6, len(sim))
 
     # filter with stars, attitude estimated from perturbed per-set priors
-    obs = OF.transits_from_simulation(sim, stars, attitude="true", moon_sigma_us=5.0, moon_t=moon_t)
+    obs = OT.transits_from_simulation(sim, stars, attitude="true", moon_sigma_us=5.0, moon_t=moon_t)
     from tests.test_orbit_filter import _given_attitude     # the same draws as the test (its ATT_SIGMA)
 
     obs.set_attitude = _given_attitude(sim, obs, rng)
@@ -76,7 +78,7 @@ def bench_orbit_filter():
         del res
 
     # Moon only, true attitude, no process noise (the batch's problem plus the prior)
-    obs_m = OF.transits_from_simulation(sim, None, attitude="true", moon_sigma_us=5.0, moon_t=moon_t)
+    obs_m = OT.transits_from_simulation(sim, None, attitude="true", moon_sigma_us=5.0, moon_t=moon_t)
     moon_only = {}
     for it in (1, 2):
         t0 = time.perf_counter()
@@ -95,7 +97,7 @@ def bench_orbit_filter():
     sol = N.solve_orbit(nav, sim.truth_state + PERTURB, epoch, force_model=sim.force_model, tables=sim.tables)
     el_b = time.perf_counter() - t0
     _, rsw_b = N.position_errors(sol.trajectory, sim.truth_trajectory, obs_m.tau_s)
-    xb = OF._interp_rows(sol.trajectory, obs_m.tau_s[-1:])[0][0]
+    xb = interp_rows(sol.trajectory, obs_m.tau_s[-1:])[0][0]
     # batch combined with the filter's prior (information form), compared with the Moon-only EKF
     from spintrack.models.orbit.integrate import interpolate_stm
 

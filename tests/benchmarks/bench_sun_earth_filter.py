@@ -43,7 +43,8 @@ def _axis_track(res, truth, t_marks):
 
 def _case(precession_deg_day, seed=7):
     from spintrack.filters.estimation.consistency import mean_bounds95
-    from spintrack.filters.explorer.sun_earth_filter import (DEFAULT_FREE, SunEarthSettings, consistency, state_errors, track_rows)
+    from spintrack.filters.explorer.sun_earth_filter import SunEarthSettings, consistency, state_errors, track_rows
+    from spintrack.filters.explorer.sun_earth_model import DEFAULT_FREE
     from tests import test_sun_earth_filter as T
 
     settings = SunEarthSettings()
@@ -107,7 +108,8 @@ def multi_seed_nees(precession_deg_day, n_seeds=20, kind="ekf"):
 
 
 def bench_sun_earth_filter():
-    from spintrack.filters.explorer.sun_earth_filter import DEFAULT_FREE, SunEarthSettings, track_rows
+    from spintrack.filters.explorer.sun_earth_filter import SunEarthSettings, track_rows
+    from spintrack.filters.explorer.sun_earth_model import DEFAULT_FREE
     from tests import test_sun_earth_filter as T
 
     # warm-up: compile the EKF and UKF kernels on a short run

@@ -1,0 +1,200 @@
+"""What a report is drawn from (issue 8): the solution, its tape and labels, the recomputed residuals.
+
+:func:`gather` collects a :class:`ReportInputs` for a ``spintrack-solution/1`` document and its
+tape: the labels (:func:`labels_for`: ``--labels``, ``--truth`` or identification), the post-fit
+transit-time residuals recomputed with :func:`spintrack.filters.estimation.batch.residual_function`
+at the solution's parameters (:func:`post_fit_residuals`), the transit sigma scaled by the
+solution's variance factor, and every star-scanner pulse with its label. A filter solution holds
+only summaries of NIS; the per-update series is recomputed by running the same filter again
+(:func:`rerun_filter`, the settings ``spintrack track`` wrote) and checked against the file's
+``nis_mean``. The figures (:mod:`spintrack.filters.report.figures`) and the summary
+(:mod:`spintrack.filters.report.summary`) read only the :class:`ReportInputs`.
+"""
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+
+@dataclass
+class ReportInputs:
+    """What the figures are drawn from (all numbers in the units named)."""
+
+    solution: dict
+    tape_name: str
+    epoch: str
+    method: str
+    t_s: np.ndarray                 # transit times of the labelled transits, s after epoch
+    residual_us: np.ndarray
+    source: list
+    slit: np.ndarray
+    set_id: np.ndarray
+    rejected: np.ndarray            # bool per transit
+    sigma_us: float
+    pulse_t_s: np.ndarray           # every star-scanner pulse
+    pulse_source: list              # its label or None
+    pulse_slit: np.ndarray
+    pulse_set: np.ndarray
+    labels_from: str
+    truth: dict | None = None
+    filter_series: dict | None = None
+    notes: list = field(default_factory=list)
+
+
+def config_for(tape, config_path=None):
+    """The configuration: ``config_path``, else the tape's ``config`` metadata
+    (relative to the bundled data/ directory, as ``spintrack simulate`` writes it)."""
+    from spintrack.filters.io.config import load_config
+    from spintrack.models.errors import InputError
+    from spintrack.models.paths import data_dir
+
+    if config_path:
+        return load_config(config_path)
+    name = tape.metadata.get("config")
+    if not name:
+        raise InputError("<tape>", None, "the tape names no configuration: give --config CFG")
+    path = Path(name) if Path(name).is_absolute() else data_dir() / name
+    return load_config(path)
+
+
+def labels_for(tape, config, labels_path=None, truth_path=None):
+    """``(sources, slits, where)``: --labels, --truth or identification."""
+    from spintrack.filters.io.labels import read_labels, read_truth_labels
+    from spintrack.models.errors import InputError
+
+    if labels_path:
+        s, sl = read_labels(labels_path, len(tape))
+        return s, sl, f"labels {Path(labels_path).name}"
+    if truth_path:
+        s, sl = read_truth_labels(truth_path, len(tape))
+        return s, sl, "simulation truth"
+    from spintrack.filters.identify.scat import identify_tape
+
+    ident = identify_tape(tape, config)
+    if not ident.identified:
+        raise InputError("<tape>", None, f"identification failed: {ident.reason or ident.status}")
+    return ident.source, ident.slit, "identification"
+
+
+def model_parameter_values(doc) -> tuple:
+    """``(model, {name: value})`` the residuals are evaluated at."""
+    from spintrack.filters.estimation import batch
+    from spintrack.models.attitude import model_by_name
+
+    model = model_by_name(doc.get("model", "fixed-axis"))
+    values = dict(doc["parameters"])
+    if model.name != "fixed-axis" and doc.get("model_parameters"):
+        values = dict(doc["model_parameters"])
+    return model, {k: float(values[k]) for k in batch.model_parameters(model)}
+
+
+def post_fit_residuals(doc, obs):
+    """Residuals (us) of every transit of ``obs`` at the solution's parameters."""
+    from spintrack.filters.estimation import batch
+
+    model, params = model_parameter_values(doc)
+    fun, _, x0, _ = batch.residual_function(obs, params, ["s0_deg"] if model.name == "fixed-axis"
+                                            else [batch.model_parameters(model)[0]], model=model)
+    return np.asarray(fun(x0), dtype=float) * 1e6
+
+
+def _mean_of_date_rotation(tape):
+    """ICRS -> mean of date at the tape's epoch (:func:`spintrack.models.ephemeris.mean_of_date_rotation`)."""
+    from spintrack.models.ephemeris import mean_of_date_rotation
+    from spintrack.models.timescales import time_from_utc
+
+    return mean_of_date_rotation(time_from_utc(tape.epoch))
+
+
+def is_filter(doc) -> bool:
+    return str(doc.get("method", "")).split("+")[0] in ("ekf", "ukf")
+
+
+def rerun_filter(doc, tape, config, truth=None, inflate=100.0):
+    """Per-update NIS, innovations, S and (with a truth) NEES of a filter
+    solution, recomputed by running the engine that wrote it (the file's
+    ``engine``: :func:`spintrack.filters.scanner.scan_engine.track_tape_scan` for "scan", else
+    :class:`spintrack.filters.scanner.sequential.Tracker` pulse by pulse) with the settings in
+    the file (filter kind, free set, process noise; the initial-covariance
+    inflation is not stored: ``inflate``, track's default)."""
+    from spintrack.filters.scanner import sequential as sq
+    from spintrack.filters.estimation.consistency import nees
+
+    kind = str(doc["method"]).split("+")[0]
+    pn = doc.get("process_noise") or {}
+    noise = sq.ProcessNoise(axis_arcsec_per_sqrt_h=pn.get("axis_arcsec_per_sqrt_h", sq.ProcessNoise().axis_arcsec_per_sqrt_h),
+                            slit_arcsec_per_sqrt_h=pn.get("slit_arcsec_per_sqrt_h", 0.0))
+    settings = sq.FilterSettings(kind=kind, sigma_us=config.sensor.transit_sigma_us, process=noise)
+    layout = sq.Layout(list(doc["free"]))
+    rotation = _mean_of_date_rotation(tape) if config.frame == "mean-of-date" else None
+    init = sq.batch_initializer(config, layout.free, rotation=rotation, frame=config.frame)
+    if doc.get("engine") == "scan":          # the engine that wrote the file (spintrack track's default)
+        from spintrack.filters.scanner.scan_engine import track_tape_scan
+
+        res = track_tape_scan(tape, config, layout.free, settings, initializer=init, inflate=inflate,
+                              rotation=rotation)
+    else:
+        tr = sq.Tracker(tape.epoch, config, layout.free, settings, initializer=init, inflate=inflate,
+                        rotation=rotation)
+        for i, (sid, t, kind_, w) in enumerate(zip(tape.set_id.tolist(), tape.t.tolist(), tape.kind.tolist(),
+                                                   tape.width.tolist())):
+            tr.push(sid, t, kind_, w, i)
+        tr.finish()
+        res = sq.result_of(tr, smooth=False)
+    out = {"t_s": np.array([u.t for u in res.updates]), "nis": np.array([u.nis for u in res.updates]),
+           "innovation_us": np.array([u.innovation_s for u in res.updates]) * 1e6,
+           "S_us2": np.array([u.S_s2 for u in res.updates]) * 1e12}
+    try:  # the filtered spin axis along the pass (posterior of each update)
+        ix = [res.layout.index["xi1_deg"], res.layout.index["xi2_deg"]]
+        ks = np.array([u.k for u in res.updates])
+        ts = np.asarray(res.history["t"], dtype=float)
+        if ks.size and ks.max() < ts.size and np.allclose(ts[ks], out["t_s"]):
+            xs = np.asarray(res.history["x_post"], dtype=float)[ks]
+            Ps = np.asarray(res.history["P_post"], dtype=float)[ks]
+            out["axis_xi_deg"] = xs[:, ix]
+            out["axis_cov_deg2"] = Ps[:, ix][:, :, ix]
+    except (KeyError, IndexError, ValueError, TypeError):
+        pass
+    if truth is not None:
+        errors, covs = sq.truth_state_errors(res, {k: float(v) for k, v in truth["parameters"].items()})
+        out["nees"] = nees(errors, covs)
+        out["nees_dim"] = int(errors.shape[1])
+    return out
+
+
+def gather(doc, tape, config, tape_name, labels_path=None, truth_path=None, filter_series=True) -> ReportInputs:
+    """Everything the figures need, from a solution, its tape and labels."""
+    from spintrack.filters.estimation import batch
+
+    sources, slits, where = labels_for(tape, config, labels_path, truth_path)
+    rotation = _mean_of_date_rotation(tape) if doc.get("frame", config.frame) == "mean-of-date" else None
+    obs = batch.observations_from_labels(tape, sources, slits, config, rotation=rotation, frame=doc.get("frame", "ICRF"))
+    r_us = post_fit_residuals(doc, obs)
+    rejected_rows = {int(e["row"]) for e in doc.get("rejected", []) if "row" in e}
+    rejected = np.array([int(r) in rejected_rows for r in obs.row], dtype=bool)
+    sigma_us = float(doc.get("transit_sigma_us") or config.sensor.transit_sigma_us)
+    vf = doc.get("variance_factor")
+    if vf:
+        sigma_us *= math.sqrt(float(vf))
+    pulse = np.asarray(tape.kind) == "pulse"
+    idx = np.flatnonzero(pulse)
+    truth = None
+    if truth_path:
+        truth = json.loads(Path(truth_path).read_text(encoding="utf-8"))
+    inputs = ReportInputs(
+        solution=doc, tape_name=tape_name, epoch=doc["epoch"], method=str(doc["method"]),
+        t_s=obs.t, residual_us=r_us, source=list(obs.source), slit=obs.slit, set_id=obs.set_id, rejected=rejected,
+        sigma_us=sigma_us, pulse_t_s=np.asarray(tape.t)[idx], pulse_source=[sources[i] for i in idx],
+        pulse_slit=np.asarray(slits)[idx], pulse_set=np.asarray(tape.set_id)[idx], labels_from=where, truth=truth)
+    if is_filter(doc) and filter_series:
+        inputs.filter_series = rerun_filter(doc, tape, config, truth)
+        mean_file = (doc.get("consistency") or {}).get("nis_mean")
+        mean_new = float(np.mean(inputs.filter_series["nis"])) if inputs.filter_series["nis"].size else float("nan")
+        if mean_file is not None and abs(mean_new - mean_file) > 1e-6 * max(1.0, abs(mean_file)):
+            inputs.notes.append(f"the recomputed NIS series (mean {mean_new:.4f}) differs from the file's "
+                                f"(mean {mean_file:.4f}): the filter was run with other settings")
+    return inputs
