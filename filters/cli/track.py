@@ -13,19 +13,19 @@ standard error (file, line, reason) and skipped, tracking continues. One engine 
 row of the next set, or the end of the input), so a file and the same rows from standard input give
 bit-identical solutions. With ``--stream`` each state update is printed as one JSON line on standard
 output when its data set has been tracked (time, tape line, source, slit, innovation, NIS, the
-posterior state at the update's time and its 1-sigma). The final estimate is referred back to the tape epoch
-(``s0_deg`` in [0, 360)) and written as ``spintrack-solution/1`` with the
-``consistency`` block (:mod:`spintrack.filters.estimation.consistency`); ``--truth`` adds NEES
-against a simulation truth (and, with ``--labels-from-truth``, initialises
-from its labels instead of identification). Default free set: the
-configuration's ``[solve] free`` plus ``sddot_deg_s2``. Importing this module does not import jax.
+posterior state at the update's time and its 1-sigma). The final estimate is referred back to the tape
+epoch (``s0_deg`` in [0, 360)) and written as ``spintrack-solution/1`` with the ``consistency`` block
+(:mod:`spintrack.filters.estimation.consistency`); ``--truth`` adds NEES against a simulation truth
+(and, with ``--labels-from-truth``, initialises from its labels instead of identification). Default
+free set: the configuration's ``[solve] free`` plus ``sddot_deg_s2``. Importing this module does not
+import jax.
 """
 from __future__ import annotations
 
 import argparse
 import sys
 
-from spintrack.filters.cli.common import EXIT_OK, UsageError
+from spintrack.filters.cli.common import EXIT_OK, UsageError, read_truth
 
 
 def register(subparsers) -> None:
@@ -72,101 +72,61 @@ def _rows_from_stdin(name="<stdin>"):
     return ts, rows()
 
 
-def cmd_track(args) -> int:
-    import json
-    import math
+def _layout(args, config):
+    """The state layout of ``--free`` (default: the configuration's ``[solve] free`` plus ``sddot_deg_s2``)."""
+    from spintrack.filters.scanner.state import Layout
 
-    import numpy as np
-
-    from spintrack.filters.estimation import batch
-    from spintrack.filters.scanner.results import truth_state_errors
-    from spintrack.filters.scanner.state import FilterSettings, Layout, ProcessNoise
-    from spintrack.filters.scanner.tracker import batch_initializer
-    from spintrack.filters.io.config import load_config
-    from spintrack.filters.estimation.consistency import consistency_block
-    from spintrack.models.errors import InputError
-    from spintrack.filters.io.solution import minimal_document, write_solution
-
-    config = load_config(args.config)
-    if config.sensor.type == "sun-earth":  # Explorer XI sun/earth rows (issue 7)
-        from spintrack.filters.cli.track_sun_earth import run as run_sun_earth
-        return run_sun_earth(args, config, None)
     free = ([f.strip() for f in args.free.split(",") if f.strip()] if args.free
             else list(dict.fromkeys(list(config.solve.free) + ["sddot_deg_s2"])))
     try:
-        layout = Layout(free)
+        return Layout(free)
     except (KeyError, ValueError) as exc:
         raise UsageError(f"--free: {exc}") from None
-    if args.labels_from_truth and not args.truth:
-        raise UsageError("--labels-from-truth needs --truth")
-    noise = ProcessNoise() if args.axis_noise is None else ProcessNoise(axis_arcsec_per_sqrt_h=args.axis_noise)
-    settings = FilterSettings(kind=args.filter, sigma_us=config.sensor.transit_sigma_us, process=noise)
 
-    truth = None
-    if args.truth:
-        from spintrack.models.errors import read_json
 
-        truth = read_json(args.truth)
-        if truth.get("format") != "spintrack-truth/1":
-            raise InputError(args.truth, None, "not a spintrack-truth/1 document")
+def _truth_labels(truth):
+    """``labels(rows) -> (sources, slits)`` from a truth document's rows (``--labels-from-truth``)."""
+    import numpy as np
 
-    if args.tape == "-":
-        ts, rows = _rows_from_stdin()
-        epoch = ts.epoch
-    else:
-        from spintrack.filters.io.tape import read_tape
+    trows = truth.get("rows", [])
+    src = [r.get("source") for r in trows]
+    sl = np.array([r.get("slit") or 0 for r in trows], dtype=np.int64)
+    return lambda idx: ([src[i] for i in idx], sl[idx])
 
-        tape = read_tape(args.tape)
-        epoch = tape.epoch
-        rows = None
 
-    rotation = None
-    if config.frame == "mean-of-date":
-        from spintrack.models.ephemeris import mean_of_date_rotation
-        from spintrack.models.timescales import time_from_utc
-
-        rotation = mean_of_date_rotation(time_from_utc(epoch))
-    labels = None
-    if args.labels_from_truth:
-        trows = truth.get("rows", [])
-        src = [r.get("source") for r in trows]
-        sl = np.array([r.get("slit") or 0 for r in trows], dtype=np.int64)
-        labels = lambda idx: ([src[i] for i in idx], sl[idx])  # noqa: E731
-    init = batch_initializer(config, layout.free, labels=labels, rotation=rotation, frame=config.frame)
+def _stream_updates(free):
+    """``on_update(up, state)`` printing one JSON line per state update on standard output (``--stream``): the
+    update and the posterior state at its time."""
+    import json
+    import math
 
     out = sys.stdout
 
     def on_update(up, st):
         line = {"t": up.t, "row": up.row, "set": up.set_id, "source": up.source, "slit": up.slit,
                 "innovation_us": up.innovation_s * 1e6, "nis": up.nis,
-                "state": {k: float(v) for k, v in zip(layout.free, st.x)},
-                "sigma": {k: float(math.sqrt(max(st.P[i, i], 0.0))) for i, k in enumerate(layout.free)}}
+                "state": {k: float(v) for k, v in zip(free, st.x)},
+                "sigma": {k: float(math.sqrt(max(st.P[i, i], 0.0))) for i, k in enumerate(free)}}
         out.write(json.dumps(line) + "\n")
         out.flush()
 
-    def on_event(e):
-        print(f"spintrack: track: {e['event']} at t={e['t']:.3f} s {e.get('how', e.get('reason', ''))}",
-              file=sys.stderr, flush=True)
+    return on_update
 
-    from spintrack.filters.scanner.scan_engine import ScanTracker
 
-    engine = ScanTracker(epoch, config, layout.free, settings, initializer=init, inflate=args.inflate,
-                         rotation=rotation, on_update=on_update if args.stream else None, on_event=on_event)
-    try:
-        if rows is None:
-            engine.push_rows(tape.set_id, tape.t, tape.kind, tape.width)
-        else:
-            for i, row in enumerate(rows):
-                engine.push(row.set_id, row.t, row.kind, row.width, i)
-        res = engine.finish(smooth=args.smooth)
-    except RuntimeError as exc:
-        raise InputError(args.tape if args.tape != "-" else "<stdin>", None, str(exc)) from None
+def _print_event(e):
+    print(f"spintrack: track: {e['event']} at t={e['t']:.3f} s {e.get('how', e.get('reason', ''))}",
+          file=sys.stderr, flush=True)
 
-    errors = covs = None
-    if truth is not None:
-        tp = {k: float(v) for k, v in truth["parameters"].items()}
-        errors, covs = truth_state_errors(res, tp)
-    cons = consistency_block(res.updates, errors, covs)
+
+def solution_document(res, cons, epoch, config, layout, args, noise) -> dict:
+    """The ``spintrack-solution/1`` document of a :class:`spintrack.filters.scanner.results.TrackResult`
+    (smoothed with ``--smooth``), its consistency block ``cons``, the engine and process noise, and a
+    warning when the model does not fit the pulses."""
+    import numpy as np
+
+    from spintrack.filters.estimation.batch import model_parameters
+    from spintrack.filters.io.solution import minimal_document
+
     use_smooth = args.smooth and res.smoothed_parameters is not None
     params = res.smoothed_parameters if use_smooth else res.parameters
     sigma = res.sigma(smoothed=use_smooth)
@@ -180,7 +140,7 @@ def cmd_track(args) -> int:
                            identified=[{"source": s, "slit": sl, "n": n} for (s, sl), n in
                                        sorted(identified.items(), key=lambda kv: (-kv[1], kv[0]))],
                            consistency=cons)
-    doc["filter_parameters"] = {k: float(res.parameters[k]) for k in batch.model_parameters()}
+    doc["filter_parameters"] = {k: float(res.parameters[k]) for k in model_parameters()}
     doc["filter_sigma"] = res.sigma()
     doc["covariance"] = {"labels": list(layout.free),
                          "matrix": (res.smoothed_covariance if use_smooth else res.covariance).tolist()}
@@ -203,6 +163,67 @@ def cmd_track(args) -> int:
                         f"after every re-acquisition){hint}")
     if warnings:
         doc["warnings"] = warnings
+    return doc
+
+
+def cmd_track(args) -> int:
+    from spintrack.filters.scanner.results import truth_state_errors
+    from spintrack.filters.scanner.scan_engine import ScanTracker
+    from spintrack.filters.scanner.state import FilterSettings, ProcessNoise
+    from spintrack.filters.scanner.tracker import batch_initializer
+    from spintrack.filters.io.config import load_config
+    from spintrack.filters.estimation.consistency import consistency_block
+    from spintrack.models.errors import InputError
+    from spintrack.filters.io.solution import write_solution
+
+    config = load_config(args.config)
+    if config.sensor.type == "sun-earth":  # Explorer XI sun/earth rows (issue 7)
+        from spintrack.filters.cli.track_sun_earth import run as run_sun_earth
+        return run_sun_earth(args, config, None)
+    layout = _layout(args, config)
+    if args.labels_from_truth and not args.truth:
+        raise UsageError("--labels-from-truth needs --truth")
+    noise = ProcessNoise() if args.axis_noise is None else ProcessNoise(axis_arcsec_per_sqrt_h=args.axis_noise)
+    settings = FilterSettings(kind=args.filter, sigma_us=config.sensor.transit_sigma_us, process=noise)
+    truth = read_truth(args.truth) if args.truth else None
+
+    tape = rows = None
+    if args.tape == "-":
+        ts, rows = _rows_from_stdin()
+        epoch = ts.epoch
+    else:
+        from spintrack.filters.io.tape import read_tape
+
+        tape = read_tape(args.tape)
+        epoch = tape.epoch
+
+    rotation = None
+    if config.frame == "mean-of-date":
+        from spintrack.models.ephemeris import mean_of_date_rotation
+        from spintrack.models.timescales import time_from_utc
+
+        rotation = mean_of_date_rotation(time_from_utc(epoch))
+    labels = _truth_labels(truth) if args.labels_from_truth else None
+    init = batch_initializer(config, layout.free, labels=labels, rotation=rotation, frame=config.frame)
+
+    engine = ScanTracker(epoch, config, layout.free, settings, initializer=init, inflate=args.inflate,
+                         rotation=rotation, on_update=_stream_updates(layout.free) if args.stream else None,
+                         on_event=_print_event)
+    try:
+        if rows is None:
+            engine.push_rows(tape.set_id, tape.t, tape.kind, tape.width)
+        else:
+            for i, row in enumerate(rows):
+                engine.push(row.set_id, row.t, row.kind, row.width, i)
+        res = engine.finish(smooth=args.smooth)
+    except RuntimeError as exc:
+        raise InputError(args.tape if args.tape != "-" else "<stdin>", None, str(exc)) from None
+
+    errors = covs = None
+    if truth is not None:
+        errors, covs = truth_state_errors(res, {k: float(v) for k, v in truth["parameters"].items()})
+    cons = consistency_block(res.updates, errors, covs)
+    doc = solution_document(res, cons, epoch, config, layout, args, noise)
     write_solution(args.out, doc)
     if args.aem:
         from spintrack.filters.io import ccsds as export
@@ -216,6 +237,6 @@ def cmd_track(args) -> int:
           + (f"; gated {cons['nis_gated_bounds95'][0]:.3f}-{cons['nis_gated_bounds95'][1]:.3f}"
              if cons.get("nis_gated_bounds95") and None not in cons["nis_gated_bounds95"] else "") + "), "
           f"{doc['divergences']} divergence(s)", file=sys.stderr)
-    for w in warnings:
+    for w in doc.get("warnings") or []:
         print(f"spintrack: warning: {w}", file=sys.stderr)
     return EXIT_OK
