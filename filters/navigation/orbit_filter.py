@@ -48,7 +48,7 @@ jax autodiff of :func:`spintrack.models.orbit.measurements.slit_normal` (one vma
 kernel); the predicted time is ``t_c = t - g / (dg/dt)`` (stars: two Newton
 steps from the measured time, < 1e-12 s).
 
-**Linearisation** (as :mod:`spintrack.filters.scanner.gentime`'s tables): the rows
+**Linearisation** (as the star tracker linearises its candidate transits, docs/sequential.md): the rows
 of a data set are linearised in one batch at the state when the set starts;
 the predicted time under the current state is ``t_c + H (x - x_lin)``.  A
 set's remaining rows are re-linearised when the attitude has moved from its
