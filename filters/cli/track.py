@@ -22,7 +22,6 @@ import jax.
 """
 from __future__ import annotations
 
-import argparse
 import sys
 
 from spintrack.filters.cli.common import EXIT_OK, UsageError, read_truth
@@ -49,7 +48,6 @@ def register(subparsers) -> None:
                    help="initial covariance = batch covariance of the first data set times this (default 100)")
     p.add_argument("--aem", help="also write a CCSDS AEM (KVN, SPIN) of the final estimate over the pass")
     p.add_argument("--aem-step", type=float, default=1.0, help="AEM sample step in seconds (default 1)")
-    p.add_argument("--engine", choices=("scan",), default="scan", help=argparse.SUPPRESS)   # the one engine (was a choice)
     p.set_defaults(func=cmd_track)
 
 
