@@ -163,6 +163,8 @@ def simulate(scenario: Scenario, seed: int, progress=None) -> Simulation:
 
     ``progress`` is an optional callable ``progress(done_sets, total_sets)``.
     """
+    # Long because: one seeded generator is drawn in a fixed order through the whole pass (attitude, sets,
+    # stars, noise, widths); the seeds' tapes are reproduced bit for bit only while that order is kept.
     from spintrack.models import catalog as catalog_mod
     from spintrack.models import ephemeris as eph
     from spintrack.models.timescales import time_from_utc

@@ -177,3 +177,23 @@ def test_architecture_page_names_only_what_exists():
     stages = {p.name for p in (ROOT / "filters").iterdir() if (p / "__init__.py").exists()}
     assert stages == set(STAGES), stages ^ set(STAGES)
     assert all(f"`{s}/`" in text for s in stages), [s for s in stages if f"`{s}/`" not in text]
+
+
+def test_module_and_function_sizes():
+    """No module over ~600 lines and no function over ~100 without a reason written at its top
+    (``Long because:`` in the module docstring, or a ``# Long because:`` comment opening the function)."""
+    bad = []
+    for name, path in MODULES.items():
+        src = path.read_text()
+        lines = src.splitlines()
+        tree = ast.parse(src)
+        doc = ast.get_docstring(tree) or ""
+        if len(lines) > 650 and "Long because:" not in doc:
+            bad.append(f"{path.relative_to(ROOT)}: {len(lines)} lines")
+        for node in ast.walk(tree):
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                n = node.end_lineno - node.lineno + 1
+                head = "\n".join(lines[node.lineno - 1:node.lineno + 40])
+                if n > 110 and "# Long because:" not in head:
+                    bad.append(f"{path.relative_to(ROOT)}:{node.lineno}: {node.name} is {n} lines")
+    assert not bad, "\n".join(bad)

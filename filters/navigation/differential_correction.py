@@ -282,6 +282,8 @@ def solve_orbit(obs: NavObservations, x0_guess, epoch, *, force_model=None, tabl
     ``nonlinearity_check``: measure the second-order term of the residuals over the 1-sigma
     ellipsoid (12 extra propagations; :attr:`OrbitSolution.nonlinearity`).
     """
+    # Long because: the options (corrections, probe, arc extension, rejection, nonlinearity check) each add a
+    # few lines around one Gauss-Newton loop whose state they share; split, each piece would take it all.
     import time as _time
 
     from spintrack.models.orbit import measurements as M
