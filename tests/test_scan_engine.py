@@ -85,11 +85,20 @@ def test_a_stream_in_any_chunks_gives_the_whole_tape_bit_for_bit(runs):
     for kind in ("ekf", "ukf"):
         st = FilterSettings(kind=kind, process=ProcessNoise.none())
         one = ScanTracker(tape.epoch, cfg, FREE, st, initializer=init, inflate=1e4)
+        shown = {}
         for i, (s_, t, k, w) in enumerate(zip(tape.set_id.tolist(), tape.t.tolist(), tape.kind.tolist(),
                                               tape.width.tolist())):
             one.push(s_, t, k, w, i)
-        bad = _same(out[kind], one.finish(smooth=True))
-        assert not bad, f"{kind}, row by row: differs in {bad}"
+            if i % 97 == 0:              # a live view of the set so far now and then: it must change nothing
+                shown.update({u.row: (u.source, u.slit) for u, _ in one.provisional()})
+        res = one.finish(smooth=True)
+        bad = _same(out[kind], res)
+        assert not bad, f"{kind}, row by row with provisional views: differs in {bad}"
+        # the provisional views (the second set, the first one being acquired at its end) mostly agree with the final
+        final = {u.row: (u.source, u.slit) for u in res.updates}
+        assert len(shown) > 500, len(shown)
+        agree = sum(final.get(r) == v for r, v in shown.items()) / len(shown)
+        assert agree > 0.98, f"{kind}: {agree:.4f} of the provisional updates are final ones"
         chunks = ScanTracker(tape.epoch, cfg, FREE, st, initializer=init, inflate=1e4)
         cuts = np.sort(rng.choice(np.arange(1, len(tape)), 40, replace=False))
         for a, b in zip(np.concatenate([[0], cuts]), np.concatenate([cuts, [len(tape)]])):
@@ -361,3 +370,60 @@ def test_a_gap_in_the_data_is_not_a_divergence():
     stars = sum(1 for i in keep if sim.t[i] > t_gap + 30.0 and src[i] and src[i].startswith("HIP "))
     assert right > 0.95, f"{right:.3f} of the updates after the gap match the truth labels"
     assert len(after) > 0.9 * stars, f"{len(after)} updates after the gap for {stars} star pulses"
+
+
+def test_stream_shows_the_set_so_far_while_it_arrives(runs, tmp_path):
+    """``track - --stream`` with rows arriving at a pulse's pace: the updates of the set still arriving are shown
+    (``"provisional": true``) before the set ends, each a short time after its pulse was written (the final lines
+    come only at the set's end, about 14 s of pulses later), and they are the final updates. Reference: the
+    writer's clock; the set's own final lines."""
+    import json
+    import subprocess
+    import sys
+    import threading
+    import time
+
+    from spintrack.filters.io.tape import format_tape
+
+    sim, tape, cfg, _ = runs
+    lines = format_tape(tape).splitlines(keepends=True)
+    header = len(lines) - len(tape)
+    first2 = header + int(np.flatnonzero(tape.set_id == 2)[0])          # the first line of set 2
+    p = subprocess.Popen([sys.executable, "-m", "spintrack.filters.cli", "track", "-", "--stream", "--config",
+                          str(CONFIG), "--free", ",".join(FREE), "--out", str(tmp_path / "s.json")],
+                         stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, bufsize=1)
+    seen = []                                  # (wall time, line)
+
+    def read():
+        for line in p.stdout:
+            seen.append((time.perf_counter(), json.loads(line)))
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    p.stdin.write("".join(lines[:first2 + 1]))        # set 1 and the first row of set 2: set 1 is tracked
+    p.stdin.flush()
+    deadline = time.perf_counter() + 240.0
+    while not seen and time.perf_counter() < deadline:
+        time.sleep(0.05)
+    assert seen, "set 1's updates never came"
+    written = {}
+    n_live = 300                                       # then 300 rows of set 2 at a pulse's pace (5 ms)
+    for k, line in enumerate(lines[first2 + 1:first2 + 1 + n_live]):
+        p.stdin.write(line)
+        p.stdin.flush()
+        written[first2 + 1 + k - header] = time.perf_counter()
+        time.sleep(0.005)
+    time.sleep(1.0)
+    live = [(w, x) for w, x in seen if x["provisional"]]
+    p.stdin.write("".join(lines[first2 + 1 + n_live:]))
+    p.stdin.close()
+    assert p.wait(timeout=240) == 0, p.stderr.read()
+    reader.join(timeout=10)
+    final = {x["row"]: (x["source"], x["slit"]) for _, x in seen if not x["provisional"]}
+    assert live, "no provisional line while set 2 arrived"
+    delay = np.array([w - written[x["row"]] for w, x in live if x["row"] in written])
+    assert delay.size > 0.5 * sum(1 for r in written if r in final), (delay.size, len(written))
+    # shown while the set arrives: seconds before its end, not at it (the set's rows still to come are ~13 s of pulses)
+    assert np.median(delay) < 1.0, f"provisional lines {np.median(delay):.3f} s after their pulses (median)"
+    agree = np.mean([final.get(x["row"]) == (x["source"], x["slit"]) for _, x in live])
+    assert agree > 0.98, agree

@@ -192,9 +192,14 @@ def test_stdin_stream_slow_writer_with_garbage(pass2, tmp_path):
     w.wait()
     assert r.returncode == 0, r.stderr
     assert "rejected" in r.stderr and ":1002:" in r.stderr and ":1003:" in r.stderr, r.stderr
-    streamed = [json.loads(l) for l in r.stdout.splitlines()]
+    lines = [json.loads(l) for l in r.stdout.splitlines()]
+    streamed = [x for x in lines if not x["provisional"]]
     sol = json.loads(out.read_text())
     assert len(streamed) == sol["n_used"] > 0.9 * sum(1 for s in doc["rows"] if s["source"] and s["source"].startswith("HIP"))
+    # provisional lines (a set shown while it arrives, tests/test_scan_engine.py) are final ones too
+    final = {x["row"]: (x["source"], x["slit"]) for x in streamed}
+    shown = [x for x in lines if x["provisional"]]
+    assert sum(final.get(x["row"]) == (x["source"], x["slit"]) for x in shown) >= 0.98 * len(shown)
     assert 0.0 <= sol["parameters"]["s0_deg"] < 360.0
     c = sol["consistency"]
     assert c["nis_bounds95"][0] - 0.05 < c["nis_mean"] < c["nis_bounds95"][1] + 0.1, c["nis_mean"]

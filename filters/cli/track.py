@@ -51,12 +51,50 @@ def register(subparsers) -> None:
     p.set_defaults(func=cmd_track)
 
 
+class StandardInput:
+    """Standard input read in blocks as a binary stream (``readline``), with :meth:`waiting`: whether more input is
+    already at hand (a full line in the buffer, or bytes ready on the descriptor). ``track -`` tracks a data set
+    when it ends and, with ``--stream``, shows the set so far whenever the input pauses."""
+
+    def __init__(self, fd: int):
+        self.fd = fd
+        self.buf = b""
+        self.pos = 0
+        self.eof = False
+
+    def readline(self) -> bytes:
+        import os
+
+        while True:
+            i = self.buf.find(b"\n", self.pos)
+            if i >= 0:
+                line, self.pos = self.buf[self.pos:i + 1], i + 1
+                return line
+            if self.eof:
+                line, self.buf, self.pos = self.buf[self.pos:], b"", 0
+                return line
+            chunk = os.read(self.fd, 1 << 16)
+            self.buf, self.pos = self.buf[self.pos:] + chunk, 0
+            self.eof = not chunk
+
+    def waiting(self) -> bool:
+        import select
+
+        if self.eof or self.buf.find(b"\n", self.pos) >= 0:
+            return True
+        try:
+            return bool(select.select([self.fd], [], [], 0)[0])
+        except (OSError, ValueError):        # not selectable: assume more comes
+            return True
+
+
 def _rows_from_stdin(name="<stdin>"):
-    """(TapeStream, generator of rows) skipping unparsable lines with a message on stderr."""
+    """(TapeStream, StandardInput, generator of rows) skipping unparsable lines with a message on stderr."""
     from spintrack.models.errors import InputError
     from spintrack.filters.io.tape import iter_tape
 
-    ts = iter_tape(sys.stdin, name)
+    source = StandardInput(sys.stdin.fileno())
+    ts = iter_tape(source, name)
 
     def rows():
         while True:
@@ -67,7 +105,7 @@ def _rows_from_stdin(name="<stdin>"):
             except InputError as exc:
                 print(f"spintrack: warning: rejected {exc} (tracking continues)", file=sys.stderr, flush=True)
 
-    return ts, rows()
+    return ts, source, rows()
 
 
 def _layout(args, config):
@@ -93,22 +131,47 @@ def _truth_labels(truth):
 
 
 def _stream_updates(free):
-    """``on_update(up, state)`` printing one JSON line per state update on standard output (``--stream``): the
-    update and the posterior state at its time."""
+    """``on_update(up, state, provisional=False)`` printing one JSON line per state update on standard output
+    (``--stream``): the update, the posterior state at its time and its 1-sigma; ``provisional`` marks the lines of
+    a data set still arriving (:meth:`ScanTracker.provisional`), which its final lines follow when it ends."""
     import json
     import math
 
     out = sys.stdout
 
-    def on_update(up, st):
+    def on_update(up, st, provisional=False):
         line = {"t": up.t, "row": up.row, "set": up.set_id, "source": up.source, "slit": up.slit,
                 "innovation_us": up.innovation_s * 1e6, "nis": up.nis,
                 "state": {k: float(v) for k, v in zip(free, st.x)},
-                "sigma": {k: float(math.sqrt(max(st.P[i, i], 0.0))) for i, k in enumerate(free)}}
+                "sigma": {k: float(math.sqrt(max(st.P[i, i], 0.0))) for i, k in enumerate(free)},
+                "provisional": provisional}
         out.write(json.dumps(line) + "\n")
         out.flush()
 
     return on_update
+
+
+PROVISIONAL_EVERY_S = 0.02     # --stream: the set so far shown at most this often when the input pauses
+
+
+def _track_stdin(engine, source, rows, show):
+    """Push the rows read from standard input; when the input pauses (``--stream``: ``show`` not None), show the
+    updates of the set so far that were not shown yet (provisional lines)."""
+    import time
+
+    shown_set, shown_row = None, -1
+    last = -1.0
+    for i, row in enumerate(rows):
+        engine.push(row.set_id, row.t, row.kind, row.width, i)
+        if show is None or source.waiting() or time.perf_counter() - last < PROVISIONAL_EVERY_S:
+            continue
+        last = time.perf_counter()
+        if shown_set != row.set_id:
+            shown_set, shown_row = row.set_id, -1
+        for up, st in engine.provisional():
+            if up.row > shown_row:
+                show(up, st, provisional=True)
+                shown_row = up.row
 
 
 def _print_event(e):
@@ -187,7 +250,7 @@ def cmd_track(args) -> int:
 
     tape = rows = None
     if args.tape == "-":
-        ts, rows = _rows_from_stdin()
+        ts, source, rows = _rows_from_stdin()
         epoch = ts.epoch
     else:
         from spintrack.filters.io.tape import read_tape
@@ -211,8 +274,7 @@ def cmd_track(args) -> int:
         if rows is None:
             engine.push_rows(tape.set_id, tape.t, tape.kind, tape.width)
         else:
-            for i, row in enumerate(rows):
-                engine.push(row.set_id, row.t, row.kind, row.width, i)
+            _track_stdin(engine, source, rows, engine.on_update)
         res = engine.finish(smooth=args.smooth)
     except RuntimeError as exc:
         raise InputError(args.tape if args.tape != "-" else "<stdin>", None, str(exc)) from None

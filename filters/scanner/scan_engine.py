@@ -169,9 +169,44 @@ class ScanTracker:
             self._dirs.update(set_directions(self.tr.sky, self.tr.segments[-1].keep, {set_id: t_mid}, self._nodes))
         return self._dirs[set_id]
 
+    def provisional(self) -> list:
+        """The updates of the data set still arriving, tracked as far as its rows go, nothing committed:
+        ``[(Update, State)]`` (``Update.k`` is -1), for a live view between a pulse and the end of its set. The
+        set's final updates (on_update, the result) come when it ends and do not depend on these calls; a set
+        that is being acquired (no filter yet), or has no pulse, gives none."""
+        from spintrack.filters.scanner.filter import Update
+
+        f = self.tr.filter
+        if f is None or not self._rows:
+            return []
+        t, kind, width, row = (np.array(c) for c in zip(*self._rows))
+        self.t, self.kind, self.width, self.row = t.astype(float), kind, width.astype(float), row.astype(np.int64)
+        self.is_pulse = kind == "pulse"
+        self.set_id = int(self._set)
+        guess = self.reach_guess
+        got = self.track(0, t.size, commit=False)
+        self.reach_guess = guess
+        if got is None:
+            return []
+        out, t_ref, src, slit = got
+        names = f.names
+        ups = []
+        for i in range(out["t"].size):
+            c = int(out["cid"][i])
+            y, S = float(out["y"][i]), float(out["S"][i])
+            up = Update(t=float(out["t"][i]), row=int(out["row"][i]), set_id=self.set_id, source=names[int(src[c])],
+                        slit=int(slit[c]), innovation_s=y, S_s2=S, nis=y * y / S, k=-1,
+                        nis_limit=float(out["nis_limit"][i]))
+            ups.append((up, f._state_at(up.t, np.asarray(out["x_post"][i]), np.asarray(out["P_post"][i]), t_ref,
+                                        f.tail)))
+        return ups
+
     # ------------------------------------------------------------------
-    def track(self, a: int, b: int) -> int | None:
-        """Track rows ``[a, b)`` (one data set's run); returns the row of a divergence or None."""
+    def track(self, a: int, b: int, commit: bool = True):
+        """Track rows ``[a, b)`` (one data set's run); returns the row of a divergence or None. ``commit=False``
+        (:meth:`provisional`): the set's updates ``(out, t_ref, src, slit)`` without divergence tests, and
+        nothing of the engine's state changed but for what the committed run would change the same way (the set's
+        reference time and directions)."""
         tr = self.tr
         f = tr.filter
         L = f.layout
@@ -190,7 +225,7 @@ class ScanTracker:
         dirs = self.directions(set_id)
         tpred, src, slit, cand = set_candidates(tr.sensor, p, lin.chain, dirs, t_ref, tp_all, f.log_prior,
                                                 self.width[idx])
-        f.n_refresh += 1
+        f.n_refresh += commit
         free_cols = tuple(PARAM_ORDER.index(k) for k in L.free)
         parts, win_all, first_clutter_all, ncl, wstat, wnoise = self._set_passes(
             f, tp_all, cand, dirs, parameter_vector(p, lin.chain), t_ref, free_cols, tpred.size)
@@ -200,6 +235,8 @@ class ScanTracker:
         out = {"t": tp_all[idx_w], "row": self.row[idx[idx_w]], "cid": cand["cid"][idx_w, kbw], "y": cat("y"), "S": cat("S"),
                "nis_limit": cat("nis_limit"), "x_prior": cat("x_prior"), "P_prior": cat("P_prior"),
                "x_post": cat("x_post"), "P_post": cat("P_post")}
+        if not commit:
+            return out, t_ref, src, slit
         step_of = idx_w                                  # the pulse of each update
         cut, reason = self._divergence(f, step_of, out, tp_all, tpred, N)
         keep = np.arange(idx_w.size) if cut is None else np.flatnonzero(step_of <= cut)
