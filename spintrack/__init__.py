@@ -9,7 +9,7 @@ stays cheap (no jax, no skyfield).
 
 >>> import spintrack
 >>> spintrack.read_tape.__module__
-'spintrack.filters.io.tape'
+'spintrack.filters.io.tape_reader'
 """
 from __future__ import annotations
 
@@ -22,7 +22,7 @@ except PackageNotFoundError:      # running from a checkout that was not install
     __version__ = "0+unknown"
 
 _PUBLIC = {
-    "read_tape": "spintrack.filters.io.tape",
+    "read_tape": "spintrack.filters.io.tape_reader",
     "write_tape": "spintrack.filters.io.tape",
     "load_config": "spintrack.filters.io.config",
     "load_scenario": "spintrack.filters.io.scenarios",

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from scipy.stats import chi2, truncnorm
 
-from spintrack.filters.estimation import batch
+from spintrack.filters.estimation import batch, batch_problem, observations
 from spintrack.filters.cli.command import main
 from spintrack.filters.io.simulation import simulation_to_tape
 from spintrack.filters.io.config import load_config
@@ -46,7 +46,7 @@ def _one_set(seed, **changes):
     scenario = dataclasses.replace(load_scenario("ats3-day269"), n_sets=1, **changes)
     sim = simulate(scenario, seed)
     tape = simulation_to_tape(scenario, sim)
-    obs = batch.observations_from_labels(tape, sim.source, sim.slit, load_config(CONFIG))
+    obs = observations.observations_from_labels(tape, sim.source, sim.slit, load_config(CONFIG))
     return scenario, sim, tape, obs
 
 
@@ -64,14 +64,14 @@ def _synthetic(zenith_deg, seed=1, duration_s=14.0, sigma_us=30.0, params=TRUTH)
     stars = np.stack([np.sin(z) * np.cos(a), np.sin(z) * np.sin(a), np.cos(z)], -1) @ H  # S1 = H^T u
     tr = SlitScanner().predict_transits(params, stars, 0.0, duration_s)
     t = tr["t"] + rng.normal(0.0, sigma_us * 1e-6, tr["t"].size)
-    return batch.Observations(t=t, directions=stars[tr["source"]], slit=tr["slit"],
-                              source=[f"star {i}" for i in tr["source"]])
+    return observations.Observations(t=t, directions=stars[tr["source"]], slit=tr["slit"],
+                                     source=[f"star {i}" for i in tr["source"]])
 
 
 def test_jacobian_matches_central_differences(day269):
     _, sim, _, obs = day269
     p = dict(_truth(sim), xi1_deg=_truth(sim)["xi1_deg"] + 0.01, sigma_deg=84.25)  # residuals of ~0.1 s
-    r, J, labels = batch.residuals_and_jacobian(obs, p, NINE)
+    r, J, labels = batch_problem.residuals_and_jacobian(obs, p, NINE)
     # steps: ~1e-5 of a turn in angle terms, scaled by t^k for the rate terms; central differences are
     # then good to ~h^2 f'''/6 ~ 1e-9 relative, well above round-off (1e-16 |r| / h)
     span = float(obs.t.max())
@@ -81,7 +81,7 @@ def test_jacobian_matches_central_differences(day269):
         up, down = dict(p), dict(p)
         up[k] += h
         down[k] -= h
-        fd = (batch.residuals_and_jacobian(obs, up, NINE)[0] - batch.residuals_and_jacobian(obs, down, NINE)[0]) / (2 * h)
+        fd = (batch_problem.residuals_and_jacobian(obs, up, NINE)[0] - batch_problem.residuals_and_jacobian(obs, down, NINE)[0]) / (2 * h)
         err = np.max(np.abs(fd - J[:, i])) / np.max(np.abs(J[:, i]))
         assert err < 1e-6, f"{k}: autodiff vs central differences differ by {err:.2e} of the column"
 
@@ -93,12 +93,12 @@ def test_residual_is_time_offset_of_transit():
     obs = _synthetic(64.3 + np.linspace(-10, 10, 8), sigma_us=0.0)
     shift = np.linspace(-100e-6, 100e-6, len(obs))
     moved = dataclasses.replace(obs, t=obs.t + shift)
-    r, _, _ = batch.residuals_and_jacobian(moved, TRUTH, SCAT4)
+    r, _, _ = batch_problem.residuals_and_jacobian(moved, TRUTH, SCAT4)
     omega = np.radians(TRUTH["sdot_deg_s"])
     err = np.abs(r - shift)
     assert np.all(err <= omega * shift ** 2 + 1e-13), f"max |r - dt| = {err.max() * 1e9:.3f} ns"
     assert err.max() > 1e-10  # the first-order residual is not exact
-    r2, _, _ = batch.residuals_and_jacobian(moved, TRUTH, SCAT4, newton_steps=2)
+    r2, _, _ = batch_problem.residuals_and_jacobian(moved, TRUTH, SCAT4, newton_steps=2)
     assert np.max(np.abs(r2 - shift)) < 1e-12, f"two Newton steps: {np.max(np.abs(r2 - shift)) * 1e12:.2f} ps"
 
 
@@ -167,8 +167,8 @@ def test_precessional_reduces_to_fixed_axis_at_zero_cone():
               phi0_deg=TRUTH["s0_deg"] - 200.0, phidot_deg_s=TRUTH["sdot_deg_s"] + 11.2,
               gamma_deg=TRUTH["gamma_deg"], sigma_deg=TRUTH["sigma_deg"], epsilon_deg=TRUTH["epsilon_deg"])
     fa_params = dict(TRUTH, sddot_deg_s2=0.0)
-    r_fa, _, _ = batch.residuals_and_jacobian(obs, fa_params, SCAT4)
-    r_pr, _, _ = batch.residuals_and_jacobian(obs, pp, ["xi1_deg", "xi2_deg", "phi0_deg", "phidot_deg_s"], Precessional)
+    r_fa, _, _ = batch_problem.residuals_and_jacobian(obs, fa_params, SCAT4)
+    r_pr, _, _ = batch_problem.residuals_and_jacobian(obs, pp, ["xi1_deg", "xi2_deg", "phi0_deg", "phidot_deg_s"], Precessional)
     assert np.max(np.abs(r_fa - r_pr)) < 1e-12, f"residuals differ by {np.max(np.abs(r_fa - r_pr)):.2e} s"
     fa = batch.solve(obs, fa_params, SCAT4, reject_k=None)
     pr = batch.solve(obs, pp, ["xi1_deg", "xi2_deg", "phi0_deg", "phidot_deg_s"], model=Precessional, reject_k=None)
@@ -208,7 +208,7 @@ def test_agrees_with_scipy_least_squares(day269):
     _, sim, _, obs = day269
     truth = _truth(sim)
     start = dict(truth, xi1_deg=truth["xi1_deg"] + 0.05, s0_deg=truth["s0_deg"] + 0.05, sigma_deg=84.3)
-    fun, jac, x0, labels = batch.residual_function(obs, start, NINE)
+    fun, jac, x0, labels = batch_problem.residual_function(obs, start, NINE)
     peer = least_squares(fun, x0, jac=jac, method="lm", x_scale="jac", xtol=1e-15, ftol=1e-15, gtol=1e-15)
     ours = batch.solve(obs, start, NINE, reject_k=None)
     x_ours = np.array([ours.parameters[k] for k in labels])
@@ -229,7 +229,7 @@ def test_agrees_with_scipy_least_squares(day269):
 def test_joint_solution_shares_axis_and_refers_sets_to_epoch():
     scenario = dataclasses.replace(load_scenario("ats3-day269"), n_sets=2)
     sim = simulate(scenario, 17)
-    obs = batch.observations_from_labels(simulation_to_tape(scenario, sim), sim.source, sim.slit, load_config(CONFIG))
+    obs = observations.observations_from_labels(simulation_to_tape(scenario, sim), sim.source, sim.slit, load_config(CONFIG))
     truth = _truth(sim)
     free = ["xi1_deg", "xi2_deg", "s0_deg", "sdot_deg_s", "sigma_deg"]
     joint = batch.solve(obs, truth, free, joint=True)

@@ -12,7 +12,7 @@ import pytest
 from spintrack.filters.cli.command import main
 from spintrack.filters.io.config import load_config, parse_config
 from spintrack.models.errors import InputError
-from spintrack.filters.io.tape import read_tape
+from spintrack.filters.io.tape_reader import read_tape
 from spintrack.models.paths import data_dir
 
 ROOT = Path(__file__).resolve().parent.parent

@@ -129,7 +129,7 @@ def test_solve_writes_aem_that_reads_back(tmp_path):
     """``spintrack solve --aem``: the AEM re-reads to the solution's spin axis and angle."""
     from spintrack.filters.io import ccsds as export
     from spintrack.filters.cli.command import main
-    from spintrack.filters.io.tape import read_tape
+    from spintrack.filters.io.tape_reader import read_tape
     from spintrack.models.paths import data_dir
 
     tape, truth = tmp_path / "t.csv", tmp_path / "t.json"

@@ -172,7 +172,7 @@ def test_cli_writer_tape_and_truth_agree_with_the_simulation(sim, tmp_path):
     transits of the same seed and interval, with 40 us noise, one truth row per pulse."""
     import json
 
-    from spintrack.filters.io.tape import read_tape
+    from spintrack.filters.io.tape_reader import read_tape
 
     from spintrack.filters.cli.command import main
 

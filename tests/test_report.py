@@ -12,7 +12,7 @@ import re
 import numpy as np
 import pytest
 
-from spintrack.filters.estimation import batch
+from spintrack.filters.estimation import batch, observations
 from spintrack.filters.report import report as rp
 from spintrack.filters.cli.command import main
 from spintrack.filters.io.simulation import simulation_to_tape, truth_document, write_json
@@ -41,7 +41,7 @@ def pass2(tmp_path_factory):
 
 
 def _solve(tape, sim, cfg, per_set=False, reject_k=2.0):
-    obs = batch.observations_from_labels(tape, sim.source, sim.slit, cfg)
+    obs = observations.observations_from_labels(tape, sim.source, sim.slit, cfg)
     start = {k: v for k, v in sim.truth["parameters"].items() if k not in ("ra_deg", "dec_deg")}
     sol = batch.solve(obs, start, FREE, sigma_us=cfg.sensor.transit_sigma_us, reject_k=reject_k)
     extra = {}

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from scipy.stats import poisson
 
-from spintrack.filters.estimation import batch
+from spintrack.filters.estimation import batch, observations
 from spintrack.filters.scanner import scan_engine as sf
 from spintrack.filters.scanner import sequential as sq
 from spintrack.filters.io.simulation import simulation_to_tape
@@ -79,7 +79,7 @@ def test_agrees_with_batch_on_same_pulses(runs):
         slits = np.zeros(len(tape), dtype=np.int64)
         for u in res.updates:
             sources[u.row], slits[u.row] = u.source, u.slit
-        obs = batch.observations_from_labels(tape, sources, slits, cfg, skip=())
+        obs = observations.observations_from_labels(tape, sources, slits, cfg, skip=())
         sol = batch.solve(obs, truth, FREE, sigma_us=cfg.sensor.transit_sigma_us, reject_k=None)
         for k in FREE:
             s = sol.sigma_apriori[k]

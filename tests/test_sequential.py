@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from spintrack.filters.estimation import batch
+from spintrack.filters.estimation import batch, observations, residual_kernels
 from spintrack.filters.scanner import sequential as sq
 from spintrack.filters.io.simulation import simulation_to_tape, truth_document, write_json
 from spintrack.filters.io.config import load_config
@@ -52,7 +52,7 @@ def _batch_same_pulses(res, tape, cfg, truth):
     slits = np.zeros(len(tape), dtype=np.int64)
     for u in res.updates:
         sources[u.row], slits[u.row] = u.source, u.slit
-    obs = batch.observations_from_labels(tape, sources, slits, cfg, skip=())
+    obs = observations.observations_from_labels(tape, sources, slits, cfg, skip=())
     assert len(obs) == rows.size
     return batch.solve(obs, truth, FREE, sigma_us=cfg.sensor.transit_sigma_us, reject_k=None)
 
@@ -212,7 +212,7 @@ def test_gentime_kernel_and_periodic_extension_match_the_batch_model(pass2):
     tt = tab.t_pred[rows] - lin.t + 1e-4          # off the transit: r ~ 1e-4 s, a non-trivial residual
     dirs = tab.directions[tab.source[rows]]
     r, J = sq._table_kernel_call(f.layout, p, lin.chain, tt, dirs, tab.slit[rows] - 1)
-    _, fj = batch._kernels(FixedAxis, 1)
+    _, fj = residual_kernels._kernels(FixedAxis, 1)
     n = tt.size
     shared = {k: jnp.asarray(float(v)) for k, v in p.items() if k not in sq.CHAIN}
     chain = {k: jnp.asarray(np.full(n, float(lin.chain[j]))) for j, k in enumerate(sq.CHAIN)}

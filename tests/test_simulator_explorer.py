@@ -10,7 +10,7 @@ from scipy import stats
 from spintrack.filters.cli.command import main
 from spintrack.filters.io.config import load_config
 from spintrack.filters.io.scenarios import load_scenario
-from spintrack.filters.io.tape import read_tape
+from spintrack.filters.io.tape_reader import read_tape
 from spintrack.models.attitude_explorer import ExplorerSpin
 from spintrack.models.explorer_orbit import EARTH_RADIUS_KM, position_km
 from spintrack.models.paths import data_dir

@@ -93,9 +93,9 @@ def test_direct_start_converges_and_axis_error_matches_sigma(case):
     rk = sol.rms_by_kind
     assert abs(rk["sun time"]["rms"] / config.sensor.sun_sigma_ms - 1) < 0.2, rk
     # amplitudes: relative error, so the cosine residuals over their per-row sigmas are unit normal
-    from spintrack.filters.estimation import batch
+    from spintrack.filters.estimation import observations
 
-    amp_rows = np.flatnonzero(sol.kind == batch.KIND_SUN_AMPLITUDE)
+    amp_rows = np.flatnonzero(sol.kind == observations.KIND_SUN_AMPLITUDE)
     z = sol.residual[amp_rows] / np.asarray(res.observations.sigma)[amp_rows]
     assert abs(np.sqrt(np.mean(z ** 2)) - 1) < 0.2, (rk, float(np.sqrt(np.mean(z ** 2))))
 
@@ -142,12 +142,12 @@ def test_lagrange_multiplier_form_matches_minimal(case):
     """Appendix IV as printed (9 direction cosines + omega, six orthonormality
     constraints) against the minimal (xi1, xi2, s0, sdot) solve, on the same rows
     (sun + horizon: smooth residuals)."""
-    from spintrack.filters.estimation import batch
+    from spintrack.filters.estimation import batch, observations
     from spintrack.filters.explorer import moore_lagrange as ml
     from spintrack.filters.explorer import observations as seo
 
     config, tape, ch, data, init, res = case
-    obs = res.observations.select(res.observations.kind != batch.KIND_EARTH_TERMINATOR)
+    obs = res.observations.select(res.observations.kind != observations.KIND_EARTH_TERMINATOR)
     minimal = batch.solve(obs, res.solution.parameters, FREE, model=ExplorerSpin, reject_k=None, xtol=1e-6)
     start = dict(minimal.parameters, xi1_deg=minimal.parameters["xi1_deg"] + 0.3)
     lg = ml.solve_lagrange(obs, start, seo.sensor_parameters(config))
@@ -173,10 +173,10 @@ def test_cli_solve_writes_solution(case, tmp_path):
                "--reject-k", "0", "--quiet"])
     assert rc == 0
     doc = json.loads(out.read_text())
-    from spintrack.filters.estimation import batch
+    from spintrack.filters.estimation import parameters
 
     assert doc["format"] == "spintrack-solution/1" and doc["model"] == "explorer-spin" and doc["method"] == "batch"
-    assert set(batch.model_parameters(ExplorerSpin)) <= set(doc["parameters"]), sorted(doc["parameters"])
+    assert set(parameters.model_parameters(ExplorerSpin)) <= set(doc["parameters"]), sorted(doc["parameters"])
     assert set(doc["sigma"]) == set(FREE) and all(v > 0 for v in doc["sigma"].values())
     names = {d["source"]: d["n"] for d in doc["identified"]}
     left_out = doc["earth_edges"]["grazing"] + doc["earth_edges"]["ambiguous"]

@@ -22,7 +22,9 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
 from spintrack.models.errors import InputError
-from spintrack.filters.io.tape import (KINDS, TAPE_FORMAT, Tape, TapeRow, TapeStream, format_epoch, format_tape, iter_tape, parse_epoch, read_scat_tape, read_tape, write_scat_tape, write_tape)
+from spintrack.filters.io.scat_tape import read_scat_tape, write_scat_tape
+from spintrack.filters.io.tape import KINDS, TAPE_FORMAT, Tape, TapeRow, format_epoch, format_tape, parse_epoch, write_tape
+from spintrack.filters.io.tape_reader import TapeStream, iter_tape, read_tape
 
 BAD = Path(__file__).parent / "data" / "bad_tapes"
 EPOCH = "1968-09-25T02:55:26.000000Z"

@@ -14,7 +14,8 @@ def cmd_demo(args) -> int:
     """The main job on bundled data: simulate a pass, then every later stage
     that exists (identify, solve, track, report), each checked against the
     simulation truth."""
-    from spintrack.filters.io.tape import read_scat_tape, read_tape
+    from spintrack.filters.io.scat_tape import read_scat_tape
+    from spintrack.filters.io.tape_reader import read_tape
     from spintrack.filters.report.tape_summary import format_summary, summarize
     from spintrack.models.paths import data_dir
 
@@ -27,7 +28,8 @@ def cmd_demo(args) -> int:
     tape = simulation_to_tape(scenario, sim)
     tape_path, truth_path, scat_path = out / "tape.csv", out / "truth.json", out / "tape.scat"
     from spintrack.models.atomic import write_text
-    from spintrack.filters.io.tape import format_scat_tape, format_tape
+    from spintrack.filters.io.scat_tape import format_scat_tape
+    from spintrack.filters.io.tape import format_tape
 
     write_text(tape_path, format_tape(tape))
     write_text(truth_path, json.dumps(truth_document(sim), indent=1) + "\n")

@@ -62,7 +62,7 @@ def cmd_export(args) -> int:
         if duration is None:
             if not args.tape:
                 raise UsageError("give --duration S or --tape TAPE (its span)")
-            from spintrack.filters.io.tape import read_tape
+            from spintrack.filters.io.tape_reader import read_tape
 
             tape = read_tape(args.tape)
             duration = float(tape.t.max()) - args.start if len(tape) else 0.0

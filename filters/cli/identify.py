@@ -52,7 +52,7 @@ def cmd_identify(args) -> int:
     from spintrack.models.atomic import atomic_write
     from spintrack.filters.io.config import load_config
     from spintrack.filters.identify.scat import identify_tape
-    from spintrack.filters.io.tape import read_tape
+    from spintrack.filters.io.tape_reader import read_tape
 
     tape = read_tape(args.tape)
     config = load_config(args.config)

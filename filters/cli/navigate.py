@@ -318,7 +318,7 @@ def _moon_rows_from_tape(path, tape, config):
     """Moon egress rows of one tape: identification labels, per-set batch attitudes from the stars."""
     import numpy as np
 
-    from spintrack.filters.estimation import batch
+    from spintrack.filters.estimation import batch, observations, parameters
     from spintrack.filters.identify.starting_values import starting_values
     from spintrack.models.errors import InputError
     from spintrack.filters.identify.scat import identify_tape
@@ -329,10 +329,10 @@ def _moon_rows_from_tape(path, tape, config):
     if not ident.identified:
         raise InputError(path, None, f"identification failed: {ident.reason or ident.status}")
     free = list(config.solve.free)
-    unknown = [f for f in free if f not in batch.model_parameters(FixedAxis)]
+    unknown = [f for f in free if f not in parameters.model_parameters(FixedAxis)]
     if unknown:
         raise InputError(config.path, None, f"[solve] free: unknown parameter(s) {', '.join(unknown)}")
-    obs = batch.observations_from_labels(tape, ident.source, ident.slit, config, frame="ICRF")
+    obs = observations.observations_from_labels(tape, ident.source, ident.slit, config, frame="ICRF")
     atts, summary = {}, []
     for rep in ident.sets:
         sid = int(rep["set"])
@@ -370,7 +370,7 @@ def cmd_navigate(args) -> int:
     from spintrack.models.atomic import write_text
     from spintrack.filters.io.config import load_config
     from spintrack.models.errors import InputError
-    from spintrack.filters.io.tape import read_tape
+    from spintrack.filters.io.tape_reader import read_tape
     from spintrack.models.orbit.geostationary import geostationary_state
     from spintrack.models.orbit.measurements import ATTITUDE_KEYS
     from spintrack.models.orbit.simulate_nav import tdb_seconds_after

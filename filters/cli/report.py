@@ -41,7 +41,7 @@ def cmd_report(args) -> int:
 
     from spintrack.filters.report import report
     from spintrack.filters.io.solution import read_solution
-    from spintrack.filters.io.tape import read_tape
+    from spintrack.filters.io.tape_reader import read_tape
 
     if args.labels and args.truth:
         raise UsageError("give --labels or --truth, not both")

@@ -54,7 +54,8 @@ def _simulate(scenario_name, seed, sets=None, noise_rate=None, progress_label=No
 
 def cmd_simulate(args) -> int:
     from spintrack.models.atomic import write_text
-    from spintrack.filters.io.tape import format_scat_tape, format_tape
+    from spintrack.filters.io.scat_tape import format_scat_tape
+    from spintrack.filters.io.tape import format_tape
 
     if args.scat:
         from spintrack.filters.io.scenarios import load_scenario

@@ -52,11 +52,11 @@ def register(subparsers) -> None:
 
 
 def cmd_solve(args) -> int:
-    from spintrack.filters.estimation import batch
+    from spintrack.filters.estimation import batch, observations, parameters
     from spintrack.filters.io.config import load_config
     from spintrack.models.errors import InputError
     from spintrack.filters.io.solution import solution_document, write_solution
-    from spintrack.filters.io.tape import read_tape
+    from spintrack.filters.io.tape_reader import read_tape
     from spintrack.models.attitude import model_by_name
 
     tape = read_tape(args.tape)
@@ -65,7 +65,7 @@ def cmd_solve(args) -> int:
         from spintrack.filters.cli.solve_sun_earth import run as run_sun_earth
         return run_sun_earth(args, config, tape)
     model = model_by_name(args.model)
-    names = batch.model_parameters(model)
+    names = parameters.model_parameters(model)
     free = [f.strip() for f in args.free.split(",") if f.strip()] if args.free else list(config.solve.free)
     if model.name == "precessional" and not args.free:
         raise UsageError("--model precessional needs --free (e.g. xi1_deg,xi2_deg,theta_deg,psi0_deg,psidot_deg_s,"
@@ -103,7 +103,7 @@ def cmd_solve(args) -> int:
         from spintrack.models.timescales import time_from_utc
 
         rotation = mean_of_date_rotation(time_from_utc(tape.epoch))
-    obs = batch.observations_from_labels(tape, sources, slits, config, rotation=rotation, frame=config.frame)
+    obs = observations.observations_from_labels(tape, sources, slits, config, rotation=rotation, frame=config.frame)
     if len(obs) < len(free) + 1:
         raise InputError(args.tape, None, f"only {len(obs)} labelled star/planet transits for {len(free)} free parameters")
 

@@ -65,7 +65,8 @@ def run(args, config, tape) -> int:
     of :mod:`spintrack.filters.cli.solve`, the loaded configuration and tape)."""
     import json
 
-    from spintrack.filters.estimation import batch
+    from spintrack.filters.estimation import batch, parameters
+    from spintrack.models.attitude_explorer import ExplorerSpin
     from spintrack.filters.explorer import observations as seo
     from spintrack.models.atomic import atomic_write
     from spintrack.models.errors import InputError
@@ -77,7 +78,7 @@ def run(args, config, tape) -> int:
             raise UsageError(f"--{opt} does not apply to a sun-earth tape (the observations label themselves)")
     if getattr(args, "joint", False) or getattr(args, "per_set", False) or getattr(args, "aem", None):
         raise UsageError("--joint, --per-set and --aem are not available for a sun-earth tape")
-    names = batch.model_parameters(batch.ExplorerSpin)
+    names = parameters.model_parameters(ExplorerSpin)
     free = [f.strip() for f in args.free.split(",") if f.strip()] if args.free else list(config.solve.free)
     unknown = [f for f in free if f not in names]
     if unknown:

@@ -8,7 +8,7 @@
                     [--engine scan|per-pulse]
 
 ``TAPE`` may be ``-``: rows are read from standard input as they arrive
-(:func:`spintrack.filters.io.tape.iter_tape`); a line that does not parse is reported on
+(:func:`spintrack.filters.io.tape_reader.iter_tape`); a line that does not parse is reported on
 standard error (file, line, reason) and skipped, tracking continues. With
 ``--stream`` each state update is printed as one JSON line on standard
 output (time, tape line, source, slit, innovation, NIS, the current state
@@ -63,7 +63,7 @@ def register(subparsers) -> None:
 def _rows_from_stdin(name="<stdin>"):
     """(TapeStream, generator of rows) skipping unparsable lines with a message on stderr."""
     from spintrack.models.errors import InputError
-    from spintrack.filters.io.tape import iter_tape
+    from spintrack.filters.io.tape_reader import iter_tape
 
     ts = iter_tape(sys.stdin, name)
 
@@ -85,6 +85,7 @@ def cmd_track(args) -> int:
 
     import numpy as np
 
+    from spintrack.filters.estimation import parameters
     from spintrack.filters.scanner import sequential as sq
     from spintrack.filters.io.config import load_config
     from spintrack.filters.estimation.consistency import consistency_block
@@ -118,7 +119,7 @@ def cmd_track(args) -> int:
         ts, rows = _rows_from_stdin()
         epoch = ts.epoch
     else:
-        from spintrack.filters.io.tape import read_tape
+        from spintrack.filters.io.tape_reader import read_tape
 
         tape = read_tape(args.tape)
         epoch = tape.epoch
@@ -201,7 +202,7 @@ def cmd_track(args) -> int:
                            identified=[{"source": s, "slit": sl, "n": n} for (s, sl), n in
                                        sorted(identified.items(), key=lambda kv: (-kv[1], kv[0]))],
                            consistency=cons)
-    doc["filter_parameters"] = {k: float(res.parameters[k]) for k in sq.batch.model_parameters()}
+    doc["filter_parameters"] = {k: float(res.parameters[k]) for k in parameters.model_parameters()}
     doc["filter_sigma"] = res.sigma()
     doc["covariance"] = {"labels": list(layout.free),
                          "matrix": (res.smoothed_covariance if use_smooth else res.covariance).tolist()}

@@ -135,7 +135,7 @@ def run(args, config, tape) -> int:
     if getattr(args, "labels_from_truth", False):
         raise UsageError("--labels-from-truth applies to slit-scanner tapes (sun/earth rows carry no labels)")
     if tape is None:
-        from spintrack.filters.io.tape import read_tape
+        from spintrack.filters.io.tape_reader import read_tape
 
         tape = read_tape(args.tape)
     if args.free:

@@ -12,7 +12,7 @@ x3 (the angular momentum). In the body-frame convention of
 (so ``A = M(0)^T``: x1 = i4, x2 = j4, x3 = k4 at the epoch), which is all
 the sensor constraints need (:class:`MooreMatrixSpin`); the residuals and
 their derivatives are the batch solver's own kernels
-(:func:`spintrack.filters.estimation.batch._kernels_sun_earth`) evaluated on this model.
+(:func:`spintrack.filters.estimation.residual_kernels._kernels_sun_earth`) evaluated on this model.
 
 "Constraints": the nine elements are tied by the six orthonormality
 conditions ``x_i . x_j = delta_ij`` (i <= j), linearised about the current
@@ -40,7 +40,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from spintrack.filters.estimation import batch
+from spintrack.filters.estimation import residual_kernels
 from spintrack.models.jaxconfig import jnp
 
 ELEMENTS = tuple(f"a{i}{j}" for j in (1, 2, 3) for i in (1, 2, 3))   # column by column: x1, x2, x3
@@ -105,7 +105,7 @@ def residuals_and_jacobian(obs, b, sensor_params):
         idx = np.flatnonzero(obs.kind == kind)
         size = bucket_size(idx.size)
         rows = tuple(jnp.asarray(pad_rows(a[idx], size)) for a in (obs.t, obs.directions, obs.target, obs.extra))
-        _, fj = batch._kernels_sun_earth(MooreMatrixSpin, int(kind), 1)
+        _, fj = residual_kernels._kernels_sun_earth(MooreMatrixSpin, int(kind), 1)
         rk, (jf, _) = fj(fixed, free, {}, *rows)
         r[idx] = np.asarray(rk)[:idx.size]
         for col, name in enumerate(ELEMENTS + ("omega_deg_s",)):
@@ -135,7 +135,7 @@ class LagrangeSolution:
 def solve_lagrange(obs, params0, sensor_params, weights=None, max_iter: int = 30,
                    tol: float = 1e-10, xtol_sigma: float = 1e-3) -> LagrangeSolution:
     """Iterate Moore's bordered normal equations from the flat spin ``params0``
-    (ExplorerSpin keys) on sun/earth ``obs`` (:class:`spintrack.filters.estimation.batch.Observations`
+    (ExplorerSpin keys) on sun/earth ``obs`` (:class:`spintrack.filters.estimation.observations.Observations`
     with per-row sigma). ``weights`` (N,) overrides ``1 / obs.sigma**2``
     (e.g. zero for rejected rows). Converged when the largest correction of
     a direction cosine is below ``tol``, or every correction below

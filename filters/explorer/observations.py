@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from spintrack.filters.estimation import batch
+from spintrack.filters.estimation import batch, batch_problem, observations, parameters, residual_kernels
 from spintrack.models.errors import InputError
 from spintrack.models.attitude_explorer import ExplorerSpin
 
@@ -155,7 +155,7 @@ def sensor_parameters(config) -> dict:
 
 
 def build_observations(data: SunEarthTape, config, earth_channels=None, use_amplitudes: bool = True):
-    """:class:`spintrack.filters.estimation.batch.Observations` for Appendix IV: per spike a sun-time row
+    """:class:`spintrack.filters.estimation.observations.Observations` for Appendix IV: per spike a sun-time row
     (sigma ``sun_sigma_ms``) and, if the amplitude is present, an amplitude row
     (sigma in cosine units ``amplitude_sigma`` x the cosine the amplitude reads with the configured
     calibration, floored at 0.05: the amplitude's error is relative, "a few percent"); per edge a
@@ -170,8 +170,10 @@ def build_observations(data: SunEarthTape, config, earth_channels=None, use_ampl
     ia = np.flatnonzero(amp_ok)
     t = np.concatenate([data.t_sun, data.t_sun[ia], data.t_earth])
     vec = np.concatenate([data.sun_at_spike, data.sun_at_spike[ia], data.earth_vector])
-    kind = np.concatenate([np.full(ns, batch.KIND_SUN_TIME), np.full(ia.size, batch.KIND_SUN_AMPLITUDE),
-                           np.where(ch == TERMINATOR, batch.KIND_EARTH_TERMINATOR, batch.KIND_EARTH_HORIZON)])
+    kind = np.concatenate([np.full(ns, observations.KIND_SUN_TIME),
+                           np.full(ia.size, observations.KIND_SUN_AMPLITUDE),
+                           np.where(ch == TERMINATOR, observations.KIND_EARTH_TERMINATOR,
+                                    observations.KIND_EARTH_HORIZON)])
     gain = s.sun_gain * (1.0 + s.sun_gain_drift_per_day * data.t_sun[ia] / 86400.0)
     cos_read = np.clip(data.amplitude[ia] / gain, 0.05, None) ** (1.0 / s.sun_cal_exponent)
     sigma = np.concatenate([np.full(ns, s.sun_sigma_ms * 1e-3), s.amplitude_sigma * cos_read,
@@ -182,10 +184,11 @@ def build_observations(data: SunEarthTape, config, earth_channels=None, use_ampl
     sets = np.concatenate([data.set_sun, data.set_sun[ia], data.set_earth])
     source = ["Sun"] * (ns + ia.size) + [("Earth terminator" if c == TERMINATOR else "Earth horizon") for c in ch]
     order = np.argsort(t, kind="stable")
-    return batch.Observations(t=t[order], directions=vec[order], slit=np.zeros(t.size, dtype=np.int64),
-                              set_id=sets[order], source=[source[i] for i in order], row=rows[order],
-                              target=target[order], frame=data.frame, n_pulses=data.n_rows, skipped=dict(data.skipped),
-                              kind=kind[order], sigma=sigma[order], extra=extra[order])
+    return observations.Observations(t=t[order], directions=vec[order], slit=np.zeros(t.size, dtype=np.int64),
+                                     set_id=sets[order], source=[source[i] for i in order], row=rows[order],
+                                     target=target[order], frame=data.frame, n_pulses=data.n_rows,
+                                     skipped=dict(data.skipped),
+                                     kind=kind[order], sigma=sigma[order], extra=extra[order])
 
 
 def earth_channel_residuals(params, data: SunEarthTape, model=ExplorerSpin) -> np.ndarray:
@@ -198,14 +201,14 @@ def earth_channel_residuals(params, data: SunEarthTape, model=ExplorerSpin) -> n
     out = np.zeros((n, 2))
     if n == 0:
         return out
-    names = batch.model_parameters(model)
-    defaults = batch.model_defaults(model)
+    names = parameters.model_parameters(model)
+    defaults = parameters.model_defaults(model)
     shared = {k: jnp.asarray(float(params.get(k, defaults.get(k, 0.0)))) for k in names}
     size = bucket_size(n)
     rows = tuple(jnp.asarray(pad_rows(a, size)) for a in (data.t_earth, data.earth_vector, np.zeros(n),
                                                             data.sun_at_edge))
-    for col, kind in enumerate((batch.KIND_EARTH_HORIZON, batch.KIND_EARTH_TERMINATOR)):
-        f, _ = batch._kernels_sun_earth(model, kind, 1)
+    for col, kind in enumerate((observations.KIND_EARTH_HORIZON, observations.KIND_EARTH_TERMINATOR)):
+        f, _ = residual_kernels._kernels_sun_earth(model, kind, 1)
         out[:, col] = np.asarray(f(shared, {}, {}, *rows))[:n]
     return out
 
@@ -218,7 +221,7 @@ def _valid_channels(params, data: SunEarthTape, model=ExplorerSpin):
     lit, X . S > 0 (as :func:`spintrack.models.sensors.earth_sensor.limb_contact_sunlit`,
     with a Sun per row). Terminator: the field overlaps the disk,
     o . e > cos(rho + alpha)."""
-    p = {**batch.model_defaults(model), **{k: float(v) for k, v in params.items()}}
+    p = {**parameters.model_defaults(model), **{k: float(v) for k, v in params.items()}}
     from spintrack.models.jaxconfig import jnp
 
     t = data.t_earth
@@ -368,7 +371,7 @@ class SunEarthSolution:
     n_terminator: int
     n_horizon: int
     initial: dict
-    observations: object             # the final batch.Observations
+    observations: object             # the final estimation.observations.Observations
     stable: bool = True              # the final solution classifies every edge as used
     n_grazing: int = 0               # earth edges left out as grazing (drop_grazing_edges)
     n_ambiguous: int = 0             # earth edges left out as ambiguous (channel still changing)
@@ -392,7 +395,7 @@ def _best_start(init, data, config, model, xtol, use_amplitudes, **solve_kw) -> 
     for p0 in [init.params] + list(init.alternatives):
         channels, _ = classify_earth_edges(p0, data, model)
         obs = build_observations(data, config, channels, use_amplitudes)
-        obs = obs.select(obs.kind != batch.KIND_EARTH_TERMINATOR)
+        obs = obs.select(obs.kind != observations.KIND_EARTH_TERMINATOR)
         try:
             sol = batch.solve(obs, p0, base, model=model, reject_k=ROBUST_K, reject_passes=ROBUST_PASSES,
                               xtol=xtol, **solve_kw)
@@ -424,7 +427,7 @@ def solve_tape(data: SunEarthTape, config, params0=None, free=None, reject_k: fl
     if params0 is None:
         init = initial_approximation(data, config)
         params0 = _best_start(init, data, config, model, xtol, use_amplitudes, **solve_kw)
-    params = {**batch.model_defaults(model), **sensor_parameters(config), **dict(params0)}
+    params = {**parameters.model_defaults(model), **sensor_parameters(config), **dict(params0)}
     free = list(config.solve.free) if free is None else list(free)
     # the optional attitude terms (nutation, roll: "parameters the data can confirm or reject") join
     # only the final solve, from the converged base solution: free from the start, at the direct
@@ -440,7 +443,7 @@ def solve_tape(data: SunEarthTape, config, params0=None, free=None, reject_k: fl
         # the classification passes use the horizon edges only: the terminator residual is only piecewise
         # smooth (a maximum over the field's edge circle) and, near the limb-terminator junction, has
         # false local minima that hold the fit ~0.1 deg from the truth; horizon + sun rows have none
-        obs = obs.select(obs.kind != batch.KIND_EARTH_TERMINATOR)
+        obs = obs.select(obs.kind != observations.KIND_EARTH_TERMINATOR)
         sol = batch.solve(obs, params, base_free, model=model, reject_k=ROBUST_K, reject_passes=ROBUST_PASSES,
                           xtol=xtol, **solve_kw)
         params = dict(sol.parameters)
@@ -486,13 +489,13 @@ def drop_grazing_edges(obs, params, free, model=ExplorerSpin):
     Jacobian (per sigma) far above its kind's typical one; one such row (seen: 2e4 x the median)
     dominates the normal matrix and leaves the rest rank deficient. Rows whose weighted Jacobian
     norm exceeds :data:`GRAZING_FACTOR` x the median of their kind are dropped: ``(obs, n_dropped)``."""
-    earth = np.isin(obs.kind, (batch.KIND_EARTH_HORIZON, batch.KIND_EARTH_TERMINATOR))
+    earth = np.isin(obs.kind, (observations.KIND_EARTH_HORIZON, observations.KIND_EARTH_TERMINATOR))
     if not earth.any():
         return obs, 0
-    _, J, _ = batch.residuals_and_jacobian(obs, params, free, model=model)
+    _, J, _ = batch_problem.residuals_and_jacobian(obs, params, free, model=model)
     norm = np.linalg.norm(J / np.asarray(obs.sigma)[:, None], axis=1)
     keep = np.ones(len(obs), dtype=bool)
-    for k in (batch.KIND_EARTH_HORIZON, batch.KIND_EARTH_TERMINATOR):
+    for k in (observations.KIND_EARTH_HORIZON, observations.KIND_EARTH_TERMINATOR):
         rows = obs.kind == k
         if rows.sum() >= 5:
             keep &= ~(rows & (norm > GRAZING_FACTOR * np.median(norm[rows])))

@@ -1244,7 +1244,8 @@ def refine_set_attitude(sd: SetData, directions, geometry: Geometry, sigma_us=No
 
     Returns ``(params, solution)`` or ``(None, None)`` if the fit fails.
     """
-    from spintrack.filters.estimation.batch import Observations, solve
+    from spintrack.filters.estimation.batch import solve
+    from spintrack.filters.estimation.observations import Observations
 
     idx, src, slit = confident_transits(sd, excluded)
     if idx.size < 8:

@@ -17,7 +17,7 @@ def starting_values(obs, config, model, ident, rotation, free):
         if ap is None or ap.spin_axis_ra_deg is None:
             raise InputError(config.path, None, "no starting attitude: labels were given without identification, "
                                                 "so the configuration needs [apriori] spin_axis_ra_deg/dec_deg")
-        from spintrack.filters.estimation.batch import initial_azimuth
+        from spintrack.filters.estimation.observations import initial_azimuth
         from spintrack.models.frames import ra_dec_to_axis, xi_from_axis
         import numpy as np
 

@@ -24,7 +24,7 @@ functions), each titled with the tape, the method and the epoch:
   normalised-innovation autocorrelation with its 95 % band).
 
 Residuals are recomputed from the tape and the labels with
-:func:`spintrack.filters.estimation.batch.residual_function` at the solution's parameters. A
+:func:`spintrack.filters.estimation.batch_problem.residual_function` at the solution's parameters. A
 filter solution holds only summaries of NIS; the per-update series is
 recomputed by running the same filter again (:func:`rerun_filter`, the
 settings ``spintrack track`` wrote), and checked against the file's
@@ -109,23 +109,23 @@ def labels_for(tape, config, labels_path=None, truth_path=None):
 
 def model_parameter_values(doc) -> tuple:
     """``(model, {name: value})`` the residuals are evaluated at."""
-    from spintrack.filters.estimation import batch
+    from spintrack.filters.estimation import parameters
     from spintrack.models.attitude import model_by_name
 
     model = model_by_name(doc.get("model", "fixed-axis"))
     values = dict(doc["parameters"])
     if model.name != "fixed-axis" and doc.get("model_parameters"):
         values = dict(doc["model_parameters"])
-    return model, {k: float(values[k]) for k in batch.model_parameters(model)}
+    return model, {k: float(values[k]) for k in parameters.model_parameters(model)}
 
 
 def post_fit_residuals(doc, obs):
     """Residuals (us) of every transit of ``obs`` at the solution's parameters."""
-    from spintrack.filters.estimation import batch
+    from spintrack.filters.estimation import batch_problem, parameters
 
     model, params = model_parameter_values(doc)
-    fun, _, x0, _ = batch.residual_function(obs, params, ["s0_deg"] if model.name == "fixed-axis"
-                                            else [batch.model_parameters(model)[0]], model=model)
+    fun, _, x0, _ = batch_problem.residual_function(obs, params, ["s0_deg"] if model.name == "fixed-axis"
+                                                    else [parameters.model_parameters(model)[0]], model=model)
     return np.asarray(fun(x0), dtype=float) * 1e6
 
 
@@ -192,7 +192,7 @@ def rerun_filter(doc, tape, config, truth=None, inflate=100.0):
 
 def gather(doc, tape, config, tape_name, labels_path=None, truth_path=None, filter_series=True) -> ReportInputs:
     """Everything the figures need, from a solution, its tape and labels."""
-    from spintrack.filters.estimation import batch
+    from spintrack.filters.estimation import observations
 
     sources, slits, where = labels_for(tape, config, labels_path, truth_path)
     rotation = None
@@ -201,7 +201,8 @@ def gather(doc, tape, config, tape_name, labels_path=None, truth_path=None, filt
         from spintrack.models.timescales import time_from_utc
 
         rotation = mean_of_date_rotation(time_from_utc(tape.epoch))
-    obs = batch.observations_from_labels(tape, sources, slits, config, rotation=rotation, frame=doc.get("frame", "ICRF"))
+    obs = observations.observations_from_labels(tape, sources, slits, config, rotation=rotation,
+                                                frame=doc.get("frame", "ICRF"))
     r_us = post_fit_residuals(doc, obs)
     rejected_rows = {int(e["row"]) for e in doc.get("rejected", []) if "row" in e}
     rejected = np.array([int(r) in rejected_rows for r in obs.row], dtype=bool)

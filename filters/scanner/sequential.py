@@ -1,7 +1,7 @@
 """Sequential estimation: EKF and UKF tracking a pass transit by transit, RTS smoother (issue 5).
 
 State (seed 001, Chapter 3 I.A, fixed-axis model): the free parameters of
-:func:`spintrack.filters.estimation.batch.model_parameters` in that order -- spin-axis angles
+:func:`spintrack.filters.estimation.parameters.model_parameters` in that order -- spin-axis angles
 ``xi1_deg``, ``xi2_deg``, the azimuth Taylor terms *at the state's time*
 ``s, sdot, sddot, sdddot`` (the free ones must be a prefix of that chain; the
 fixed tail keeps its configured value and is carried along exactly) and the
@@ -10,7 +10,7 @@ are not in the state.
 
 Propagation over ``dt``: the azimuth terms by the Taylor transition
 ``c(t + dt) = M(dt) c(t)`` (``M[m, k] = dt^(k-m)/(k-m)!``, the batch solver's
-:func:`spintrack.filters.estimation.batch._shift_matrix`), exact for the cubic azimuth; axis and
+:func:`spintrack.filters.estimation.parameters._shift_matrix`), exact for the cubic azimuth; axis and
 slit terms are random walks with process noise in arcsec per sqrt(hour).
 The default axis scale is the report's drift, under 14 arcmin over 28 days
 (Chapter 3 II.B): 14 arcmin / sqrt(672 h) = 32.4 arcsec/sqrt(h) (a random
@@ -20,7 +20,7 @@ highest free azimuth term.
 
 Measurement: the pulse time ``t_obs`` against the transit time of its
 associated source and slit; the residual is the batch solver's
-``r = g / (dg/dt)`` (:func:`spintrack.filters.estimation.batch._kernels`, jax autodiff of
+``r = g / (dg/dt)`` (:func:`spintrack.filters.estimation.residual_kernels._kernels`, jax autodiff of
 :func:`spintrack.models.sensors.slit_scanner.slit_constraint`), so ``h(x) = t_obs - r``.
 GENTIME: for a window of the pass the transits of every tracked source are
 predicted at a linearisation state ``x_lin`` (:meth:`SlitScanner.predict_transits`
@@ -90,7 +90,7 @@ from typing import Callable, Mapping, Sequence
 
 import numpy as np
 
-from spintrack.filters.estimation import batch
+from spintrack.filters.estimation import batch, observations, parameters
 from spintrack.filters.estimation.kalman import joseph_update, rts_recursion, wrap180  # noqa: F401 (re-exported)
 from spintrack.models.attitude import FixedAxis
 
@@ -108,7 +108,7 @@ SKIP_SOURCES = ("Moon", "Sun")
 
 def _shift(n: int, tau: float) -> np.ndarray:
     """(n, n) Taylor shift: terms about t -> terms about t + tau,
-    ``M[m, k] = tau^(k-m) / (k-m)!`` (:func:`spintrack.filters.estimation.batch._shift_matrix`)."""
+    ``M[m, k] = tau^(k-m) / (k-m)!`` (:func:`spintrack.filters.estimation.parameters._shift_matrix`)."""
     t2 = tau * tau / 2.0
     M = np.array([[1.0, tau, t2, t2 * tau / 3.0], [0.0, 1.0, tau, t2], [0.0, 0.0, 1.0, tau], [0.0, 0.0, 0.0, 1.0]])
     return M[:n, :n]
@@ -154,12 +154,12 @@ class FilterSettings:
 
 
 class Layout:
-    """Which parameters are in the state, in :func:`spintrack.filters.estimation.batch.model_parameters` order."""
+    """Which parameters are in the state, in :func:`spintrack.filters.estimation.parameters.model_parameters` order."""
 
     def __init__(self, free: Sequence[str], model=FixedAxis):
         if model is not FixedAxis:
             raise ValueError("the sequential filters support the fixed-axis model only")
-        names = batch.model_parameters(model)
+        names = parameters.model_parameters(model)
         unknown = [k for k in free if k not in names]
         if unknown:
             raise KeyError(f"unknown free parameter(s) {', '.join(unknown)}; known: {', '.join(names)}")
@@ -277,7 +277,7 @@ def propagate(layout: Layout, st: State, t: float, noise: ProcessNoise) -> tuple
 # ------------------------------------------------------------------ sky: apparent directions per data set
 class Sky:
     """Apparent directions (S1) of the catalog stars near the scanner's field and
-    the planets, per data set, as :func:`spintrack.filters.estimation.batch.observations_from_labels`
+    the planets, per data set, as :func:`spintrack.filters.estimation.observations.observations_from_labels`
     computes them (proper motion, aberration from the geostationary spacecraft,
     planets with light time and parallax). ``direction_time(t_first, sdot)``:
     the set's first pulse plus half of 25 scans, the nominal set mid time."""
@@ -334,7 +334,7 @@ PARAM_ORDER = ("xi1_deg", "xi2_deg") + CHAIN + ("gamma_deg", "sigma_deg", "epsil
 
 def transit_residual(xp, q, tau_s, direction, slit_index):
     """The batch residual ``r = g / (dg/dt)`` (one Newton step from the pulse time, as
-    :func:`spintrack.filters.estimation.batch._row_residual` with ``newton_steps=1``) as scalar formulas, for ``xp`` =
+    :func:`spintrack.filters.estimation.residual_kernels._row_residual` with ``newton_steps=1``) as scalar formulas, for ``xp`` =
     numpy or jax.numpy, broadcasting over rows and parameter sets (e.g. sigma points).
 
     ``g = n_j . (R(s(t)) H(xi1, xi2) S)`` (Chapter 3 I.A; H, R and the slit normal n_j = second row
@@ -387,7 +387,7 @@ def _table_kernel_call(layout: Layout, p: Mapping, chain: np.ndarray, tt: np.nda
     """Residual ``r`` and ``J = dr/dp`` over the free parameters at rows ``tt`` (s, relative to the
     chain's reference time): one call of the jitted jax kernel (:func:`_table_kernel`), padded to a
     power-of-two bucket (minimum 256, so a pass compiles once or twice). Agrees with the batch
-    solver's kernel (:func:`spintrack.filters.estimation.batch._kernels`) to round-off (tests/test_sequential.py)."""
+    solver's kernel (:func:`spintrack.filters.estimation.residual_kernels._kernels`) to round-off (tests/test_sequential.py)."""
     from spintrack.models.sensors.base import bucket_size, pad_rows
 
     n = tt.shape[0]
@@ -1051,7 +1051,7 @@ def batch_initializer(config, free, labels: Callable | None = None, rotation=Non
             if not ident.identified:
                 return None, {"status": ident.status}
             sources, slits = ident.source, ident.slit
-        obs = batch.observations_from_labels(sub_tape, sources, slits, config, rotation=rotation, frame=frame)
+        obs = observations.observations_from_labels(sub_tape, sources, slits, config, rotation=rotation, frame=frame)
         if len(obs) < 3 * layout.n:
             return None, {"status": f"only {len(obs)} labelled transits"}
         if ident is None:

@@ -34,7 +34,7 @@ TABLE_3_VIII = ["xi1_deg", "xi2_deg", "s0_deg", "sdot_deg_s", "sddot_deg_s2", "s
 
 
 def _setup(n_sets, seed, **changes):
-    from spintrack.filters.estimation import batch
+    from spintrack.filters.estimation import observations
     from spintrack.filters.io.simulation import simulation_to_tape
     from spintrack.filters.io.config import load_config
     from spintrack.filters.io.scenarios import load_scenario
@@ -44,7 +44,7 @@ def _setup(n_sets, seed, **changes):
     scenario = dataclasses.replace(load_scenario("ats3-day269"), n_sets=n_sets, **changes)
     sim = simulate(scenario, seed)
     tape = simulation_to_tape(scenario, sim)
-    obs = batch.observations_from_labels(tape, sim.source, sim.slit, load_config(data_dir() / "sensors" / "ats3-scns.toml"))
+    obs = observations.observations_from_labels(tape, sim.source, sim.slit, load_config(data_dir() / "sensors" / "ats3-scns.toml"))
     truth = {k: v for k, v in sim.truth["parameters"].items() if k not in ("ra_deg", "dec_deg")}
     return sim, obs, truth
 
@@ -55,7 +55,7 @@ def _diff(k, a, b):
 
 
 def efficiency(free, n_sets, seeds, reject_k=2.0):
-    from spintrack.filters.estimation import batch
+    from spintrack.filters.estimation import batch, batch_problem
 
     z_crb = {k: [] for k in free}
     z_rep = {k: [] for k in free}
@@ -65,7 +65,7 @@ def efficiency(free, n_sets, seeds, reject_k=2.0):
         start = dict(truth, xi1_deg=truth["xi1_deg"] + 0.05, xi2_deg=truth["xi2_deg"] - 0.05,
                      s0_deg=truth["s0_deg"] + 0.05)
         sol = batch.solve(obs, start, free, reject_k=reject_k)
-        crb, _, labels = batch.cramer_rao(obs, truth, free)
+        crb, _, labels = batch_problem.cramer_rao(obs, truth, free)
         n_obs.append(len(obs))
         for k in free:
             d = _diff(k, sol.parameters[k], truth[k])
@@ -78,7 +78,7 @@ def efficiency(free, n_sets, seeds, reject_k=2.0):
 def bench_batch():
     from scipy.optimize import least_squares
 
-    from spintrack.filters.estimation import batch
+    from spintrack.filters.estimation import batch, batch_problem
 
     n_seeds = int(os.environ.get("SPINTRACK_BENCH_SETS", "100"))
     rows = []
@@ -109,7 +109,7 @@ def bench_batch():
                  f"{min(times) * 1e3:.0f} ms (median {np.median(times) * 1e3:.0f})",
                  f"{sol.iterations} iterations, RMS {sol.rms_residual_us:.1f} us", "< 0.2 s"))
     # ---------------------------------------------------------------- peer
-    fun, jac, x0, labels = batch.residual_function(sub, start, NINE)
+    fun, jac, x0, labels = batch_problem.residual_function(sub, start, NINE)
     least_squares(fun, x0, jac=jac, method="lm", x_scale="jac", xtol=1e-15, ftol=1e-15, gtol=1e-15)
     t0 = time.perf_counter()
     peer = least_squares(fun, x0, jac=jac, method="lm", x_scale="jac", xtol=1e-15, ftol=1e-15, gtol=1e-15)

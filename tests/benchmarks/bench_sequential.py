@@ -53,7 +53,7 @@ def _d(k, a, b):
 
 
 def agreement(n_sets=8, seed=269):
-    from spintrack.filters.estimation import batch
+    from spintrack.filters.estimation import batch, observations
     from spintrack.filters.scanner import sequential as sq
 
     sim, tape, cfg = _sim(n_sets, seed)
@@ -66,7 +66,7 @@ def agreement(n_sets=8, seed=269):
         slits = np.zeros(len(tape), dtype=np.int64)
         for u in res.updates:
             sources[u.row], slits[u.row] = u.source, u.slit
-        obs = batch.observations_from_labels(tape, sources, slits, cfg, skip=())
+        obs = observations.observations_from_labels(tape, sources, slits, cfg, skip=())
         # the same fixed parameters as the filter (sdddot: the initialisation's value, not the truth's
         # 2.2e-9 deg/s^3, which over 8 sets moves sddot by 0.3 sigma)
         start = {**truth, **{k: res.parameters[k] for k in truth if k not in FREE}}

@@ -81,7 +81,7 @@ def _basin(offsets=(5, 10, 20, 30, 40, 50, 60), trials=4, seed=3):
 
 
 def _one_day(seed=7):
-    from spintrack.filters.estimation import batch
+    from spintrack.filters.estimation import batch_problem
     from spintrack.filters.explorer import observations as seo
     from spintrack.filters.io.config import load_config
     from spintrack.models.attitude_explorer import ExplorerSpin, explorer_params
@@ -101,8 +101,8 @@ def _one_day(seed=7):
     res = seo.solve_tape(data, config, None, free, reject_k=None)
     t_solve = time.perf_counter() - t0
     sol = res.solution
-    crb, cov, labels = batch.cramer_rao(res.observations, {**seo.sensor_parameters(config), **truth}, free,
-                                        model=ExplorerSpin)
+    crb, cov, labels = batch_problem.cramer_rao(res.observations, {**seo.sensor_parameters(config), **truth}, free,
+                                                model=ExplorerSpin)
     err = float(angular_separation_deg(ExplorerSpin.spin_axis(sol.parameters), ExplorerSpin.spin_axis(truth)))
     crb_axis = float(np.hypot(crb["xi1_deg"] * np.cos(np.radians(truth["xi2_deg"])), crb["xi2_deg"]))
     return err, crb_axis, len(res.observations), res.n_terminator, t_sim, t_solve, sol

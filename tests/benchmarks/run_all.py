@@ -110,7 +110,8 @@ def bench_transits():
 
 
 def bench_tape():
-    from spintrack.filters.io.tape import Tape, read_tape, write_tape
+    from spintrack.filters.io.tape import Tape, write_tape
+    from spintrack.filters.io.tape_reader import read_tape
 
     n = 200_000
     rng = np.random.default_rng(1)

@@ -1,0 +1,395 @@
+"""The ``spintrack-tape/1`` reader: whole file (:func:`read_tape`) and streaming (:func:`iter_tape`).
+
+The format is that of :mod:`spintrack.filters.io.tape` (``shared/spec/formats.md``
+section 2). Reading rules (every violation raises
+:class:`spintrack.models.errors.InputError` naming the file, the 1-based
+physical line and the reason):
+
+- Header lines start with ``#`` and hold ``key: value``; ``format``
+  (exactly ``spintrack-tape/1``) and ``epoch``
+  (:func:`~spintrack.filters.io.tape.parse_epoch`) are required, other keys
+  are kept in :attr:`Tape.metadata <spintrack.filters.io.tape.Tape.metadata>`.
+  A ``#`` line that is not ``key: value``, or a key given twice, is refused.
+  Blank lines are skipped anywhere; a leading UTF-8 byte-order mark is
+  ignored; a ``\\r`` before the ``\\n`` is dropped.
+- The first line that is neither blank nor ``#`` names the columns, in any
+  order. ``set``, ``t`` and ``kind`` are required; ``width`` and
+  ``amplitude`` may be absent (NaN). Unknown columns are ignored.
+- Fields are split on ``,`` (no quoting) and may carry spaces or tabs
+  around them. Numbers are plain decimal (``[+-]digits[.digits][e[+-]digits]``);
+  NaN, infinities and numbers that overflow float64 are refused; an empty
+  ``width``/``amplitude`` is NaN. ``t`` must never decrease. After the
+  column line a line starting with ``#`` is refused (metadata after the
+  data would be lost).
+
+The line-by-line reference parser (:class:`TapeStream`) gives the exact error
+and line; :func:`read_tape` takes a vectorised fast path for clean files and
+falls back to it for anything unusual.
+"""
+from __future__ import annotations
+
+import io
+import math
+import re
+from itertools import compress, repeat
+from typing import Iterator
+
+import numpy as np
+
+from spintrack.filters.io.tape import (_INT_RE, _KIND_DTYPE, _KIND_SET, _NAN, _SPACES, COLUMNS, KINDS,
+                                       REQUIRED_COLUMNS, TAPE_FORMAT, Tape, TapeRow, _read_bytes, _show,
+                                       parse_epoch)
+from spintrack.models.errors import InputError
+
+# ---------------------------------------------------------------------------
+# Line-level parsing shared by the whole-file and the streaming reader
+# ---------------------------------------------------------------------------
+
+_FLOAT_RE = re.compile(r"[+-]?(?:[0-9]+\.?[0-9]*|\.[0-9]+)(?:[eE][+-]?[0-9]+)?", re.ASCII)
+_INT64_MIN, _INT64_MAX = -(2**63), 2**63 - 1
+
+
+class _Header:
+    """Consumes the header lines one at a time, up to and including the column line."""
+
+    def __init__(self, name: str):
+        self.name = name
+        self.metadata: dict[str, str] = {}
+        self.seen_content = False
+        self.columns: list[str] | None = None
+        self.column_line: int | None = None
+        self.index: dict[str, int] = {}
+
+    def feed(self, line: str, lineno: int) -> bool:
+        """Take one physical line (without its newline); True once the column line is read."""
+        if not line.strip():
+            return False
+        self.seen_content = True
+        if line.startswith("#"):
+            key, sep, value = line[1:].partition(":")
+            key, value = key.strip(), value.strip()
+            if not sep or not key:
+                raise InputError(self.name, lineno, f"header line {_show(line)} is not '# key: value'")
+            if key in self.metadata:
+                raise InputError(self.name, lineno, f"header key {_show(key)} given twice")
+            if key == "format" and value != TAPE_FORMAT:
+                raise InputError(
+                    self.name, lineno, f"unsupported format {_show(value)} (expected {TAPE_FORMAT!r})"
+                )
+            if key == "epoch":
+                try:
+                    parse_epoch(value)
+                except ValueError as exc:
+                    raise InputError(self.name, lineno, f"bad epoch: {exc}") from None
+            self.metadata[key] = value
+            return False
+        self._check_required(lineno)
+        names = [c.strip(_SPACES) for c in line.split(",")]
+        index: dict[str, int] = {}
+        for i, col in enumerate(names):
+            if col in COLUMNS:
+                if col in index:
+                    raise InputError(self.name, lineno, f"column {col!r} named twice")
+                index[col] = i
+        for col in REQUIRED_COLUMNS:
+            if col not in index:
+                raise InputError(
+                    self.name, lineno,
+                    f"missing required column {col!r} (column line {_show(line, 60)})",
+                )
+        self.columns = names
+        self.column_line = lineno
+        self.index = index
+        return True
+
+    def _check_required(self, lineno: int):
+        for key, example in (("format", TAPE_FORMAT), ("epoch", "1968-09-25T02:55:26.000000Z")):
+            if key not in self.metadata:
+                raise InputError(self.name, lineno, f"missing '# {key}: {example}' header line")
+
+    def finish(self, last_lineno: int):
+        """Called at end of input when no column line was found: always raises."""
+        if not self.seen_content:
+            raise InputError(self.name, 1, "empty file (no '# format:' header, no column line)")
+        self._check_required(last_lineno)
+        raise InputError(self.name, last_lineno, "end of file before the column line (set,t,kind,...)")
+
+
+class _Rows:
+    """Parses data lines one at a time (the reference parser; the fast path must agree)."""
+
+    def __init__(self, name: str, header: _Header):
+        self.name = name
+        self.ncols = len(header.columns)
+        self.columns = header.columns
+        idx = header.index
+        self.i_set, self.i_t, self.i_kind = idx["set"], idx["t"], idx["kind"]
+        self.i_width = idx.get("width")
+        self.i_amp = idx.get("amplitude")
+        # Known columns in file order, so the first bad field on a line is reported.
+        self.order = sorted(idx.items(), key=lambda kv: kv[1])
+        self.last_t = -math.inf
+        self.last_line: int | None = None
+
+    def parse(self, line: str, lineno: int) -> TapeRow | None:
+        if not line.strip():
+            return None
+        if line.startswith("#"):
+            raise InputError(self.name, lineno, "'#' line after the column line (header lines go first)")
+        fields = line.split(",")
+        if len(fields) != self.ncols:
+            raise InputError(
+                self.name, lineno,
+                f"expected {self.ncols} fields ({','.join(self.columns)}), found {len(fields)}",
+            )
+        values = {}
+        for col, i in self.order:
+            text = fields[i].strip(_SPACES)
+            if col == "set":
+                values[col] = self._int(text, col, lineno)
+            elif col == "kind":
+                if text not in _KIND_SET:
+                    raise InputError(
+                        self.name, lineno, f"unknown kind {_show(text)} (expected one of {', '.join(KINDS)})"
+                    )
+                values[col] = text
+            else:
+                values[col] = self._float(text, col, lineno, optional=(col != "t"))
+        t = values["t"]
+        if t < self.last_t:
+            raise InputError(
+                self.name, lineno,
+                f"t goes backwards: {t!r} after {self.last_t!r} (line {self.last_line})",
+            )
+        self.last_t, self.last_line = t, lineno
+        return TapeRow(
+            set_id=values["set"], t=t, kind=values["kind"],
+            width=values.get("width", _NAN), amplitude=values.get("amplitude", _NAN), line=lineno,
+        )
+
+    def _int(self, text: str, col: str, lineno: int) -> int:
+        if not _INT_RE.fullmatch(text):
+            what = "empty" if not text else f"{_show(text)} is not an integer"
+            raise InputError(self.name, lineno, f"{col}: {what}")
+        digits = text.lstrip("+-")
+        value = int(text) if len(digits) <= 20 else None
+        if value is None or not _INT64_MIN <= value <= _INT64_MAX:
+            raise InputError(self.name, lineno, f"{col}: {_show(text)} is out of the int64 range")
+        return value
+
+    def _float(self, text: str, col: str, lineno: int, optional: bool) -> float:
+        if not text:
+            if optional:
+                return _NAN
+            raise InputError(self.name, lineno, f"{col}: empty")
+        if _FLOAT_RE.fullmatch(text):
+            value = float(text)
+            if not math.isfinite(value):
+                raise InputError(self.name, lineno, f"{col}: {_show(text)} overflows float64 (not finite)")
+            return value
+        try:
+            value = float(text)
+        except ValueError:
+            value = None
+        if value is not None and not math.isfinite(value):
+            raise InputError(self.name, lineno, f"{col}: {_show(text)} is not finite (NaN/inf not allowed)")
+        raise InputError(self.name, lineno, f"{col}: {_show(text)} is not a decimal number")
+
+
+def _stream_lines(stream, name: str) -> Iterator[tuple[int, str]]:
+    """(line number, line) from a text or binary stream, one ``readline`` at a time.
+
+    Lines lose their ``\\n`` and one ``\\r`` before it; a byte-order mark at
+    the start of line 1 is dropped; bytes are decoded as strict UTF-8.
+    """
+    lineno = 0
+    while True:
+        try:
+            raw = stream.readline()
+        except UnicodeDecodeError as exc:
+            raise InputError(name, lineno + 1, f"not valid UTF-8 ({exc.reason})") from None
+        if not raw:
+            return
+        lineno += 1
+        if isinstance(raw, bytes):
+            if raw.endswith(b"\n"):
+                raw = raw[:-1]
+            try:
+                line = raw.decode("utf-8")
+            except UnicodeDecodeError as exc:
+                raise InputError(name, lineno, f"not valid UTF-8 ({exc.reason})") from None
+        else:
+            line = raw[:-1] if raw.endswith("\n") else raw
+        if lineno == 1 and line.startswith("\ufeff"):
+            line = line[1:]
+        if line.endswith("\r"):
+            line = line[:-1]
+        yield lineno, line
+
+
+class TapeStream:
+    """Streaming reader of a ``spintrack-tape/1`` tape (e.g. standard input).
+
+    The header is read and checked when the object is made, so
+    :attr:`metadata`, :attr:`epoch` and :attr:`columns` are available before
+    any row. Iterating yields :class:`TapeRow` objects as their lines arrive
+    (one ``readline`` per row; nothing waits for end of file). Errors raise
+    :class:`InputError` at the offending row, after the good rows before it
+    were yielded. Single pass: a second iteration continues where the first
+    stopped.
+
+    >>> import io
+    >>> s = TapeStream(io.StringIO("# format: spintrack-tape/1\\n# epoch: 1968-09-25T02:55:26Z\\n"
+    ...                            "set,t,kind\\n1,0.5,sun\\n"))
+    >>> s.epoch, [(r.set_id, r.t, r.kind, r.line) for r in s]
+    ('1968-09-25T02:55:26Z', [(1, 0.5, 'sun', 4)])
+    """
+
+    def __init__(self, stream, name: str = "<stdin>"):
+        self.name = str(name)
+        self._lines = _stream_lines(stream, self.name)
+        header = _Header(self.name)
+        last = 0
+        for lineno, line in self._lines:
+            last = lineno
+            if header.feed(line, lineno):
+                break
+        else:
+            header.finish(last)
+        self.metadata: dict[str, str] = header.metadata
+        self.epoch: str = header.metadata["epoch"]
+        self.columns: list[str] = header.columns
+        self.column_line: int = header.column_line
+        self._rows = _Rows(self.name, header)
+
+    def __iter__(self) -> Iterator[TapeRow]:
+        rows = self._rows
+        for lineno, line in self._lines:
+            row = rows.parse(line, lineno)
+            if row is not None:
+                yield row
+
+    def read_all(self) -> Tape:
+        """The remaining rows as a :class:`Tape`."""
+        return Tape.from_rows(self.epoch, self.metadata, self)
+
+
+def iter_tape(stream, name: str = "<stdin>") -> TapeStream:
+    """Start streaming a tape from ``stream`` (text or binary): see :class:`TapeStream`.
+
+    Usage: ``ts = iter_tape(sys.stdin); ts.metadata; for row in ts: ...``.
+    A text stream in universal-newline mode (like ``sys.stdin``) also splits
+    lines at a lone ``\\r``; pass ``sys.stdin.buffer`` for byte-exact lines.
+    """
+    return TapeStream(stream, name)
+
+
+# ---------------------------------------------------------------------------
+# Whole-file reader
+# ---------------------------------------------------------------------------
+
+_NOT_FLOAT_CHARS = str.maketrans("", "", "0123456789eE+-.")
+_NOT_INT_CHARS = str.maketrans("", "", "0123456789+-")
+
+
+def read_tape(path) -> Tape:
+    """Read a whole ``spintrack-tape/1`` file (``'-'`` reads standard input).
+
+    Vectorised fast path for clean files; anything unusual (spaces around
+    fields, blank lines, errors) goes through the line-by-line reference
+    parser of :class:`TapeStream`, which gives the exact error and line.
+    Raises :class:`InputError`.
+    """
+    data, name = _read_bytes(path)
+    try:
+        text = data.decode("utf-8-sig")
+    except UnicodeDecodeError:
+        return _slow_read(data, name)
+    header = _Header(name)
+    pos, lineno, body = 0, 0, None
+    while True:
+        nl = text.find("\n", pos)
+        line = text[pos:] if nl < 0 else text[pos:nl]
+        if nl < 0 and not line:
+            break
+        lineno += 1
+        if line.endswith("\r"):
+            line = line[:-1]
+        if header.feed(line, lineno):
+            body = "" if nl < 0 else text[nl + 1:]
+            break
+        if nl < 0:
+            break
+        pos = nl + 1
+    if body is None:
+        header.finish(lineno)
+    arrays = _fast_body(body, header)
+    if arrays is None:
+        return _slow_read(data, name)
+    return Tape(header.metadata["epoch"], header.metadata, *arrays)
+
+
+def _slow_read(data: bytes, name: str) -> Tape:
+    return TapeStream(io.BytesIO(data), name).read_all()
+
+
+def _float_column(col: list[str], optional: bool) -> np.ndarray | None:
+    """float64 of clean decimal strings ('' is NaN when optional), or None when anything is unusual."""
+    n = len(col)
+    if optional and not any(col):
+        return np.full(n, np.nan)
+    if "".join(col).translate(_NOT_FLOAT_CHARS):
+        return None  # spaces, letters (nan, inf), underscores, non-ASCII digits...
+    try:
+        if optional and "" in col:
+            present = np.fromiter(map(bool, col), bool, n)
+            values = np.full(n, np.nan)
+            values[present] = np.fromiter(map(float, compress(col, present.tolist())), np.float64)
+        else:
+            values = np.fromiter(map(float, col), np.float64, n)
+    except ValueError:
+        return None
+    # Only [0-9eE+-.] got here, so NaN means empty; infinity means overflow.
+    return None if np.isinf(values).any() else values
+
+
+def _fast_body(body: str, header: _Header):
+    """Arrays (set, t, kind, width, amplitude) of a clean body, else None."""
+    idx = header.index
+    ncols = len(header.columns)
+    if body.endswith("\n"):
+        body = body[:-1]
+    if not body:
+        return (np.zeros(0, np.int64), np.zeros(0), np.zeros(0, _KIND_DTYPE), np.zeros(0), np.zeros(0))
+    if "\r" in body:
+        body = body.replace("\r\n", "\n")
+    if body.startswith("#") or "\n#" in body:
+        return None
+    lines = body.split("\n")
+    n = len(lines)
+    if set(map(str.count, lines, repeat(","))) != {ncols - 1}:
+        return None  # wrong field count or blank lines
+    flat = body.replace("\n", ",").split(",")
+
+    def column(name):
+        return flat[idx[name]::ncols]
+
+    set_col = column("set")
+    if "".join(set_col).translate(_NOT_INT_CHARS):
+        return None
+    try:
+        set_id = np.fromiter(map(int, set_col), np.int64, n)
+    except (ValueError, OverflowError):
+        return None
+    t = _float_column(column("t"), optional=False)
+    if t is None or (n > 1 and bool((t[1:] < t[:-1]).any())):
+        return None
+    kind_col = column("kind")
+    if not set(kind_col) <= _KIND_SET:
+        return None
+    kind = np.array(kind_col, dtype=_KIND_DTYPE)
+    width = _float_column(column("width"), True) if "width" in idx else np.full(n, np.nan)
+    amplitude = _float_column(column("amplitude"), True) if "amplitude" in idx else np.full(n, np.nan)
+    if width is None or amplitude is None:
+        return None
+    return set_id, t, kind, width, amplitude
