@@ -21,7 +21,9 @@ from functools import lru_cache
 import numpy as np
 import pytest
 
-from spintrack.filters.explorer.sun_earth_filter import (DEFAULT_FREE, KIND_AMPLITUDE, KIND_EARTH, KIND_SUN, SunEarthLayout, SunEarthProcessNoise, SunEarthRows, SunEarthSettings, consistency, state_errors, track_rows)
+from spintrack.filters.explorer.sun_earth_filter import SunEarthSettings, consistency, state_errors, track_rows
+from spintrack.filters.explorer.sun_earth_model import (DEFAULT_FREE, KIND_AMPLITUDE, KIND_EARTH, KIND_SUN, SunEarthLayout,
+                                                       SunEarthProcessNoise, SunEarthRows)
 from spintrack.models.attitude_explorer import DAY_S
 from spintrack.models.explorer_orbit import Orbit, earth_vector_er
 from spintrack.models.frames import ra_dec_to_axis, xi_from_axis
@@ -198,7 +200,7 @@ def test_measurement_residuals_against_numpy_geometry():
     (Appendix IV "Examination"): horizon ``(o . e - cos(rho + alpha)) / (d/dt)``, solar transit
     ``j4 . S / (d/dt)`` (central differences), amplitude ``k - i4 . S``; the flat-spin model equals
     ExplorerSpin; the Jacobian equals central differences of the residual."""
-    from spintrack.filters.explorer.sun_earth_filter import ALL_PARAMS, FlatExplorerSpin, _kernels
+    from spintrack.filters.explorer.sun_earth_model import ALL_PARAMS, FlatExplorerSpin, row_kernels
     from spintrack.models.attitude_explorer import ExplorerSpin, explorer_params
     from spintrack.models.jaxconfig import jnp
 
@@ -222,7 +224,7 @@ def test_measurement_residuals_against_numpy_geometry():
                 (KIND_SUN, 0): fan[1] / ((fan[2] - fan[0]) / 2e-4),
                 (KIND_AMPLITUDE, 0): 0.7 - M[1, 0] @ SUN}
     for (kind, ch), want in expected.items():
-        jac, _ = _kernels(kind, ch, DEFAULT_FREE, FlatExplorerSpin)
+        jac, _ = row_kernels(kind, ch, DEFAULT_FREE, FlatExplorerSpin)
         r, J = jac(x, q, t_state, t, SUN, d, 0.7)
         assert abs(float(r) - want) < 1e-8 * max(1.0, abs(want)), (kind, float(r), want)
         step = np.array([1e-5, 1e-5, 1e-3, 1e-3, 1e-5, 1e-7])
@@ -314,11 +316,13 @@ def test_ekf_and_ukf_agree(ekf_runs):
 def test_rts_matches_slit_smoother_where_transitions_coincide():
     """Without rate terms the layout's F is the slit filter's Taylor transition: the two RTS
     smoothers must give the same result on the same history (a random, consistent one)."""
-    from spintrack.filters.scanner import sequential as sq
+    from spintrack.filters.estimation.kalman import joseph_update, wrap180
+    from spintrack.filters.scanner.results import rts_smooth as slit_rts_smooth
+    from spintrack.filters.scanner.state import Layout, ProcessNoise
     from spintrack.filters.explorer.sun_earth_filter import rts_smooth
 
     free = ("xi1_deg", "xi2_deg", "s0_deg", "sdot_deg_s")
-    mine, slit = SunEarthLayout(free), sq.Layout(free)
+    mine, slit = SunEarthLayout(free), Layout(free)
     rng = np.random.default_rng(5)
     noise = SunEarthProcessNoise()
     t = np.cumsum(rng.uniform(0.5, 3.0, 40))
@@ -332,11 +336,11 @@ def test_rts_matches_slit_smoother_where_transitions_coincide():
         h["P_prior"].append(P.copy())
         H = rng.standard_normal(4)
         S = float(H @ P @ H + 1e-6)
-        x, P = sq.joseph_update(x, P, H, rng.standard_normal() * 1e-3, S, 1e-6)
+        x, P = joseph_update(x, P, H, rng.standard_normal() * 1e-3, S, 1e-6)
         h["x_post"].append(x.copy())
         h["P_post"].append(P.copy())
-    a, b = rts_smooth(mine, h), sq.rts_smooth(slit, h, sq.ProcessNoise())
-    dx = max(float(np.abs(sq.wrap180(np.asarray(u) - np.asarray(v))).max()) for u, v in zip(a["x"], b["x"]))
+    a, b = rts_smooth(mine, h), slit_rts_smooth(slit, h, ProcessNoise())
+    dx = max(float(np.abs(wrap180(np.asarray(u) - np.asarray(v))).max()) for u, v in zip(a["x"], b["x"]))
     dP = max(float(np.abs(np.asarray(u) - np.asarray(v)).max()) for u, v in zip(a["P"], b["P"]))
     assert dx < 1e-10 and dP < 1e-14, (dx, dP)
     assert np.all(np.diag(a["P"][0]) <= np.diag(h["P_post"][0]) + 1e-18)   # smoothing never loses information
