@@ -12,7 +12,7 @@ import re
 import numpy as np
 import pytest
 
-from spintrack.filters.estimation import batch
+from spintrack.filters.estimation import batch, observations
 from spintrack.filters.report import figures as rf
 from spintrack.filters.report import inputs as ri
 from spintrack.filters.report import summary as rs
@@ -43,7 +43,7 @@ def pass2(tmp_path_factory):
 
 
 def _solve(tape, sim, cfg, per_set=False, reject_k=2.0):
-    obs = batch.observations_from_labels(tape, sim.source, sim.slit, cfg)
+    obs = observations.observations_from_labels(tape, sim.source, sim.slit, cfg)
     start = {k: v for k, v in sim.truth["parameters"].items() if k not in ("ra_deg", "dec_deg")}
     sol = batch.solve(obs, start, FREE, sigma_us=cfg.sensor.transit_sigma_us, reject_k=reject_k)
     extra = {}

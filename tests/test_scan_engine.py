@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from scipy.stats import poisson
 
-from spintrack.filters.estimation import batch
+from spintrack.filters.estimation import batch, observations
 from spintrack.filters.estimation.kalman import wrap180
 from spintrack.filters.scanner import scan_engine
 from spintrack.filters.scanner.kalman_kernel import cholesky_lower, inv_spd
@@ -115,7 +115,7 @@ def test_agrees_with_batch_on_same_pulses(runs):
         slits = np.zeros(len(tape), dtype=np.int64)
         for u in res.updates:
             sources[u.row], slits[u.row] = u.source, u.slit
-        obs = batch.observations_from_labels(tape, sources, slits, cfg, skip=())
+        obs = observations.observations_from_labels(tape, sources, slits, cfg, skip=())
         sol = batch.solve(obs, truth, FREE, sigma_us=cfg.sensor.transit_sigma_us, reject_k=None)
         for k in FREE:
             s = sol.sigma_apriori[k]
@@ -309,7 +309,7 @@ def test_fixed_point_fallback_agrees_with_the_rounds_and_the_batch(runs, monkeyp
     slits = np.zeros(len(tape), dtype=np.int64)
     for u in res.updates:
         sources[u.row], slits[u.row] = u.source, u.slit
-    obs = batch.observations_from_labels(tape, sources, slits, cfg, skip=())
+    obs = observations.observations_from_labels(tape, sources, slits, cfg, skip=())
     sol = batch.solve(obs, truth, FREE, sigma_us=cfg.sensor.transit_sigma_us, reject_k=None)
     worst = max(abs(_d(k, res.parameters[k], sol.parameters[k])) / sol.sigma_apriori[k] for k in FREE)
     assert worst < 0.2, f"fixed point vs batch: {worst:.4f} sigma"

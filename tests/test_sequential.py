@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 from scipy.stats import chi2
 
-from spintrack.filters.estimation import batch
+from spintrack.filters.estimation import batch, batch_problem, observations, residual_kernels
 from spintrack.filters.estimation.kalman import joseph_update, wrap180
 from spintrack.filters.scanner.measurement import PARAM_ORDER, parameter_vector, residual_gradient
 from spintrack.filters.scanner.state import (CHAIN, FilterSettings, ProcessNoise, process_covariance, state_from_epoch,
@@ -58,7 +58,7 @@ def _batch_same_pulses(res, tape, cfg, truth):
     slits = np.zeros(len(tape), dtype=np.int64)
     for u in res.updates:
         sources[u.row], slits[u.row] = u.source, u.slit
-    obs = batch.observations_from_labels(tape, sources, slits, cfg, skip=())
+    obs = observations.observations_from_labels(tape, sources, slits, cfg, skip=())
     assert len(obs) == rows.size
     return batch.solve(obs, truth, FREE, sigma_us=cfg.sensor.transit_sigma_us, reject_k=None)
 
@@ -118,8 +118,8 @@ def test_joseph_keeps_covariance_pd_over_1e5_updates(pass2):
     res = runs["ekf"]
     L = res.layout
     # measurement rows: the batch solver's Jacobian of the pass's labelled transits at the estimate
-    obs = batch.observations_from_labels(tape, sim.source, sim.slit, cfg)
-    _, Jb, labels = batch.residuals_and_jacobian(obs, res.parameters, FREE)
+    obs = observations.observations_from_labels(tape, sim.source, sim.slit, cfg)
+    _, Jb, labels = batch_problem.residuals_and_jacobian(obs, res.parameters, FREE)
     Jrows = np.asarray(Jb)[:, [labels.index(k) for k in L.free]]
     rng = np.random.default_rng(5)
     st = state_from_epoch(L, res.parameters, res.covariance * 1e6, 0.0)
@@ -232,7 +232,7 @@ def test_scanner_measurement_matches_the_batch_model(pass2):
     tt = np.array([u.t for u in ups]) - lin.t + 1e-4
     free_cols = tuple(PARAM_ORDER.index(k) for k in f.layout.free)
     r, J = residual_gradient(list(parameter_vector(p, lin.chain)), tt, dirs, slit, columns=free_cols)
-    _, fj = batch._kernels(FixedAxis, 1)
+    _, fj = residual_kernels._kernels(FixedAxis, 1)
     n = tt.size
     shared = {k: jnp.asarray(float(v)) for k, v in p.items() if k not in CHAIN}
     chain = {k: jnp.asarray(np.full(n, float(lin.chain[j]))) for j, k in enumerate(CHAIN)}

@@ -7,7 +7,7 @@
                     [--axis-noise ARCSEC_PER_SQRT_H] [--labels-from-truth]
 
 ``TAPE`` may be ``-``: rows are read from standard input as they arrive
-(:func:`spintrack.filters.io.tape.iter_tape`); a line that does not parse is reported on
+(:func:`spintrack.filters.io.tape_reader.iter_tape`); a line that does not parse is reported on
 standard error (file, line, reason) and skipped, tracking continues. One engine serves both
 (:class:`spintrack.filters.scanner.scan_engine.ScanTracker`): a data set is tracked when it ends (a
 row of the next set, or the end of the input), so a file and the same rows from standard input give
@@ -91,7 +91,7 @@ class StandardInput:
 def _rows_from_stdin(name="<stdin>"):
     """(TapeStream, StandardInput, generator of rows) skipping unparsable lines with a message on stderr."""
     from spintrack.models.errors import InputError
-    from spintrack.filters.io.tape import iter_tape
+    from spintrack.filters.io.tape_reader import iter_tape
 
     source = StandardInput(sys.stdin.fileno())
     ts = iter_tape(source, name)
@@ -185,7 +185,7 @@ def solution_document(res, cons, epoch, config, layout, args, noise) -> dict:
     warning when the model does not fit the pulses."""
     import numpy as np
 
-    from spintrack.filters.estimation.batch import model_parameters
+    from spintrack.filters.estimation.parameters import model_parameters
     from spintrack.filters.io.solution import minimal_document
 
     use_smooth = args.smooth and res.smoothed_parameters is not None
@@ -253,7 +253,7 @@ def cmd_track(args) -> int:
         ts, source, rows = _rows_from_stdin()
         epoch = ts.epoch
     else:
-        from spintrack.filters.io.tape import read_tape
+        from spintrack.filters.io.tape_reader import read_tape
 
         tape = read_tape(args.tape)
         epoch = tape.epoch

@@ -28,7 +28,7 @@ def parameter_vector(params: Mapping, chain: np.ndarray) -> np.ndarray:
 
 def transit_residual(xp, q, tau_s, direction, slit_index):
     """The batch residual ``r = g / (dg/dt)`` (one Newton step from the pulse time, as
-    :func:`spintrack.filters.estimation.batch._row_residual` with ``newton_steps=1``) as scalar formulas, for ``xp`` =
+    :func:`spintrack.filters.estimation.residual_kernels._row_residual` with ``newton_steps=1``) as scalar formulas, for ``xp`` =
     numpy or jax.numpy, broadcasting over rows and parameter sets (e.g. sigma points).
 
     ``g = n_j . (R(s(t)) H(xi1, xi2) S)`` (Chapter 3 I.A; H, R and the slit normal n_j = second row

@@ -16,7 +16,7 @@ NODE_S = 600.0            # sky directions: interpolation nodes this far apart, 
 
 class Sky:
     """Apparent directions (S1) of the catalog stars near the scanner's field and
-    the planets, per data set, as :func:`spintrack.filters.estimation.batch.observations_from_labels`
+    the planets, per data set, as :func:`spintrack.filters.estimation.observations.observations_from_labels`
     computes them (proper motion, aberration from the geostationary spacecraft,
     planets with light time and parallax). ``direction_time(t_first, sdot)``:
     the set's first pulse plus half of 25 scans, the nominal set mid time."""

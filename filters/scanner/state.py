@@ -1,7 +1,7 @@
 """The star-scanner filter's state: which parameters it holds, how they propagate, process noise, settings.
 
 The state (seed 001, Chapter 3 I.A, fixed-axis model) is the free parameters of
-:func:`spintrack.filters.estimation.batch.model_parameters` in that order (:class:`Layout`): the axis
+:func:`spintrack.filters.estimation.parameters.model_parameters` in that order (:class:`Layout`): the axis
 angles ``xi1_deg``, ``xi2_deg``, the azimuth Taylor terms of :data:`CHAIN` *about the state's time* (the free
 ones a prefix of the chain; the fixed tail keeps its value and is carried along exactly) and the slit angles.
 Over ``dt`` the azimuth terms follow the Taylor shift (:func:`taylor_shift`, exact for the cubic azimuth), the
@@ -17,7 +17,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from spintrack.filters.estimation import batch
+from spintrack.filters.estimation import parameters
 from spintrack.models.attitude import FixedAxis
 
 
@@ -31,7 +31,7 @@ RELINEARISE = {"xi1_deg": 1e-2, "xi2_deg": 1e-2, "s0_deg": 1e-2, "sdot_deg_s": 5
 
 def taylor_shift(n: int, tau: float) -> np.ndarray:
     """(n, n) Taylor shift: terms about t -> terms about t + tau,
-    ``M[m, k] = tau^(k-m) / (k-m)!`` (:func:`spintrack.filters.estimation.batch._shift_matrix`)."""
+    ``M[m, k] = tau^(k-m) / (k-m)!`` (:func:`spintrack.filters.estimation.parameters._shift_matrix`)."""
     t2 = tau * tau / 2.0
     M = np.array([[1.0, tau, t2, t2 * tau / 3.0], [0.0, 1.0, tau, t2], [0.0, 0.0, 1.0, tau], [0.0, 0.0, 0.0, 1.0]])
     return M[:n, :n]
@@ -74,12 +74,12 @@ class FilterSettings:
 
 
 class Layout:
-    """Which parameters are in the state, in :func:`spintrack.filters.estimation.batch.model_parameters` order."""
+    """Which parameters are in the state, in :func:`spintrack.filters.estimation.parameters.model_parameters` order."""
 
     def __init__(self, free: Sequence[str], model=FixedAxis):
         if model is not FixedAxis:
             raise ValueError("the sequential filters support the fixed-axis model only")
-        names = batch.model_parameters(model)
+        names = parameters.model_parameters(model)
         unknown = [k for k in free if k not in names]
         if unknown:
             raise KeyError(f"unknown free parameter(s) {', '.join(unknown)}; known: {', '.join(names)}")

@@ -14,7 +14,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from spintrack.filters.estimation import batch
+from spintrack.filters.estimation import batch, observations
 from spintrack.filters.scanner.filter import Filter
 from spintrack.filters.scanner.sky import Sky
 from spintrack.filters.scanner.state import FilterSettings, Layout, state_from_epoch
@@ -50,7 +50,7 @@ def batch_initializer(config, free, labels: Callable | None = None, rotation=Non
             if not ident.identified:
                 return None, {"status": ident.status}
             sources, slits = ident.source, ident.slit
-        obs = batch.observations_from_labels(sub_tape, sources, slits, config, rotation=rotation, frame=frame)
+        obs = observations.observations_from_labels(sub_tape, sources, slits, config, rotation=rotation, frame=frame)
         if len(obs) < 3 * layout.n:
             return None, {"status": f"only {len(obs)} labelled transits"}
         if ident is None:
