@@ -1,4 +1,5 @@
-"""Consistency of the sequential EKF and UKF over seeded passes (issue 5): mean NIS and mean NEES
+"""Consistency of the sequential EKF and UKF over seeded passes (issue 5), on the one engine
+(:func:`spintrack.filters.scanner.scan_engine.track_tape`, a data set tracked when it ends): mean NIS and mean NEES
 against their two-sided 95 % chi-square bounds, with spurious pulses at 50 per second and the
 scenario's spin acceleration.
 
@@ -30,9 +31,9 @@ from tests.benchmarks.bench_sequential import FREE, _d, _labels_init, _sim
 def consistency_mc(n_passes=100, noise_rate=50.0, inflate=100.0, seed0=1000, kinds=("ekf", "ukf")):
     from scipy.stats import chi2
 
-    from spintrack.filters.scanner.state import FilterSettings, Layout, ProcessNoise
-    from spintrack.filters.scanner.tracker import track_tape
     from spintrack.filters.estimation.consistency import gated_mean_bounds95, mean_bounds95
+    from spintrack.filters.scanner.scan_engine import track_tape
+    from spintrack.filters.scanner.state import FilterSettings, Layout, ProcessNoise
 
     rng = np.random.default_rng(5)
     runs = {k: {"nis": [], "lim": [], "nees": [], "noise": 0, "div": 0} for k in kinds}

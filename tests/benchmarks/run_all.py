@@ -134,6 +134,7 @@ BENCHMARKS = (
     ("bench_identify", "bench_identify"),
     ("bench_batch", "bench_batch"),
     ("bench_sequential", "bench_sequential"),
+    ("bench_engine", "bench_engine"),
     ("bench_consistency", "bench_consistency"),
     ("bench_navigation", "bench_navigation"),
     ("bench_probe", "bench_probe"),
