@@ -136,6 +136,7 @@ BENCHMARKS = (
     ("bench_batch", "bench_batch"),
     ("bench_sequential", "bench_sequential"),
     ("bench_engine", "bench_engine"),
+    ("bench_stream_latency", "bench_stream_latency"),
     ("bench_consistency", "bench_consistency"),
     ("bench_navigation", "bench_navigation"),
     ("bench_probe", "bench_probe"),
