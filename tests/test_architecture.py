@@ -87,6 +87,8 @@ def test_no_top_level_filters_or_models_and_models_never_imports_filters():
             if name.startswith("spintrack.models") and mod == "spintrack":
                 bad.append(f"{path.relative_to(ROOT)}:{line}: models/ imports the facade")
     for path in (ROOT / "tests").rglob("*.py"):
+        if path.name == "_engine_before.py":       # runs the old code (commit f3e0507, old names) for bench_engine
+            continue
         for node in ast.walk(ast.parse(path.read_text())):
             mods = ([a.name for a in node.names] if isinstance(node, ast.Import) else
                     [node.module] if isinstance(node, ast.ImportFrom) and node.level == 0 and node.module else [])
