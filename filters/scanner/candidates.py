@@ -1,4 +1,4 @@
-"""Candidate transits of a data set's pulses (batched engine).
+"""Candidate transits of a data set's pulses (the tracking engine).
 
 :func:`predict_candidates` predicts every visible (source, slit) transit over a window from one state: the
 closed-form crossing azimuths of the fixed axis (:meth:`SlitScanner.crossing_azimuths_deg`) plus whole
@@ -12,7 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 K_CANDIDATES = 4          # nearest predicted transits examined per pulse
-NEAR_S = 0.05             # nothing predicted within this of a pulse: noise (as the per-pulse filter)
+NEAR_S = 0.05             # nothing predicted within this of a pulse: noise
 
 
 def predict_candidates(sensor, params: dict, chain: np.ndarray, directions: np.ndarray, tau_a: float,

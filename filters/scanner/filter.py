@@ -110,7 +110,7 @@ class Filter:
     def history(self) -> dict:
         """Per update (index 0: the initial state): ``t``, priors, posteriors and ``chain``, with the
         azimuth terms about each update time (converted from the internal reference, vectorised; an engine
-        that keeps its own arrays, the batched engine, leaves ``_history_builder`` to convert them when the
+        that keeps its own arrays, the tracking engine, leaves ``_history_builder`` to convert them when the
         history is first read: :func:`spintrack.filters.scanner.records.history_from_parts`)."""
         builder = self.__dict__.pop("_history_builder", None)
         if builder is not None:

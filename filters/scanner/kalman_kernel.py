@@ -4,8 +4,8 @@
 scalar measurements ``z = H dx + v`` in one jitted ``jax.lax.scan`` (:func:`_kf_kernel`, rows padded to a
 power-of-two bucket); :func:`priors_of` recovers the priors from the posteriors. :class:`PriorCov` gathers
 per-pulse prior covariances lazily; :func:`inv_spd`, :func:`cholesky_lower` and :func:`outer_flat` work on whole
-stacks of small matrices at once. Used by the batched engine; nothing here knows about transits, so it is the
-Kalman core a merged engine would share (docs/sequential.md, "The batched engine").
+stacks of small matrices at once. Used by the tracking engine; nothing here knows about transits
+(docs/sequential.md, "The tracking engine").
 """
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ _KERNELS: dict = {}
 def _kf_kernel(n: int):
     """jit of the Kalman filter over given scalar measurements ``z = H dx + v`` (``v ~ N(0, R)``), with the
     random-walk prior ``P + diag(q dt)`` before each: ``jax.lax.scan``, Joseph form (written symmetric) -- the
-    per-pulse filter's update once the associations and the measurement rows are known."""
+    filter's update, pulse by pulse, once the associations and the measurement rows are known."""
     key = ("kf", n)
     if key not in _KERNELS:
         from spintrack.models.jaxconfig import jax, jnp

@@ -1,4 +1,4 @@
-"""What a tracking run returns: the epoch estimate, the updates, the history, the RTS smoother (both engines).
+"""What a tracking run returns: the epoch estimate, the updates, the history, the RTS smoother.
 
 :func:`result_of` turns a tracker's last good segment into a :class:`TrackResult`: the filter's final state
 referred back to the tape epoch (formats.md section 4, ``s0_deg`` in [0, 360)), its updates and events, and the

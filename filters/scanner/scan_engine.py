@@ -7,7 +7,7 @@ and a batch solve, :func:`~spintrack.filters.scanner.tracker.batch_initializer`)
 :class:`~spintrack.filters.scanner.set_pass.SetPass` (every pulse decided under its prior -- gate, window, score with
 the detection prior and the pulse width, clutter and rare-source tests, the best pulse of a transit's gate -- and
 the Kalman recursion over the associations in one jitted scan) until at most :data:`ONE_PASS_SETTLED` of the
-decisions change, with the exact fixed point of the per-pulse rules (:meth:`ScanTracker._fixed_point`) when they do
+decisions change, with the exact fixed point of the one-pulse-at-a-time rules (:meth:`ScanTracker._fixed_point`) when they do
 not settle; the divergence tests vectorised over the set, and re-acquisition after a divergence. The outputs land in
 a :class:`~spintrack.filters.scanner.filter.Filter` (:mod:`~spintrack.filters.scanner.records`). A tape file
 (:func:`track_tape`) and the same rows from a stream give bit-identical results. docs/sequential.md, "The tracking
@@ -315,7 +315,7 @@ class ScanTracker:
         return parts, win_all, first_clutter_all, ncl, wstat, wnoise
 
     def _one_pass(self, sp: SetPass, ncl0: float, ukf: bool, n_c: int, group: np.ndarray):
-        """Associations of a whole set from few passes, then a check (docs/sequential.md, the batched engine's
+        """Associations of a whole set from few passes, then a check (docs/sequential.md, the tracking engine's
         step 4). First every pulse is associated under the prediction from the set's first state
         (:func:`_first_round`); the Kalman recursion over those associations gives each pulse's actual prior,
         under which every association is decided again (:meth:`SetPass.decide`: window, gate, score, clutter and
@@ -401,7 +401,7 @@ class ScanTracker:
 
     @staticmethod
     def _fixed_point(sp: SetPass, ncl0: float, ukf: bool, n_c: int, group: np.ndarray):
-        """Iterate associations and filter to the per-pulse filter's fixed point. Returns ``(res, win, kb,
+        """Iterate associations and filter to the fixed point of the one-pulse-at-a-time rules. Returns ``(res, win, kb,
         first_clutter, settled, p_stable)``: the filter output, winners, their candidate, the pulses whose
         first association found nothing, whether it settled within :data:`MAX_ITERATIONS`, and otherwise
         the first pulse whose decision still changed in the last iteration."""

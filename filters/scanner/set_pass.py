@@ -1,13 +1,13 @@
-"""The filter over one data set's pulses, batched over the pulses (batched engine).
+"""The filter over one data set's pulses, batched over the pulses (the tracking engine).
 
 A :class:`SetPass` holds one set's pulses with their candidate transits (:mod:`~spintrack.filters.scanner.candidates`),
-linearised (:func:`~spintrack.filters.scanner.measurement.linearise`), and the two halves of the per-pulse filter's
+linearised (:func:`~spintrack.filters.scanner.measurement.linearise`), and the two halves of the one-pulse-at-a-time filter's
 fixed point: given the priors, every pulse's association (:meth:`SetPass.decide`: window, gate, score with the
 detection prior and the width models, clutter and rare-source tests; :meth:`SetPass.associate` with the
 held-association rule; :meth:`SetPass.winners`: one pulse per transit); given the associations, the priors and
 posteriors (:meth:`SetPass.filter`: the Kalman recursion of :func:`~spintrack.filters.scanner.kalman_kernel.kalman_over`
 with the EKF's rows or the UKF's statistical linearisation). The rounds that iterate the two are
-:class:`~spintrack.filters.scanner.scan_engine._Run`'s (docs/sequential.md, "The batched engine", step 4).
+:class:`~spintrack.filters.scanner.scan_engine.ScanTracker`'s (docs/sequential.md, "The tracking engine", step 4).
 """
 from __future__ import annotations
 
@@ -20,8 +20,8 @@ from spintrack.filters.scanner.measurement import transit_residual
 
 class SetPass:
     """The filter over one data set's pulses, batched over the pulses (numpy), iterated to the fixed
-    point of the per-pulse filter: each pulse's association (gate, window, score, clutter test, best
-    pulse of a transit's gate) is decided with the prior of the per-pulse recursion at its time, and each
+    point of the one-pulse-at-a-time rules: each pulse's association (gate, window, score, clutter test, best
+    pulse of a transit's gate) is decided with the prior of the recursion at its time, and each
     prior follows from the associations before it.
 
     Given the associations, the priors and posteriors follow from the Kalman recursion over the
@@ -146,7 +146,7 @@ class SetPass:
 
     def relinearise_moved(self, xp):
         """Re-linearise the pulses (with a candidate) whose prior ``xp`` moved from their linearisation point by
-        more than the per-pulse filter's tolerances (:data:`~spintrack.filters.scanner.state.RELINEARISE`) at
+        more than the filter's tolerances (:data:`~spintrack.filters.scanner.state.RELINEARISE`) at
         it; returns those pulses."""
         move = np.abs(xp - self.lin_x) > self.f.layout.tol[None, :]
         stale = np.flatnonzero(np.any(move, axis=1) & self.has_pair)
@@ -288,7 +288,7 @@ class SetPass:
 
     def associate(self, W, res, deadline, ncl_before, n_c, first_clutter):
         """Associations of every pulse given the previous iteration's winners ``W`` (their filter output
-        ``res`` and gate deadlines): the per-pulse filter's rules -- a pulse inside the gate of the last
+        ``res`` and gate deadlines): the one-pulse-at-a-time rules -- a pulse inside the gate of the last
         association, still held, is first compared under the prior without it (same transit: the better
         pulse wins; nothing: noise; another transit: the held one commits and the pulse is associated
         under the prior with it); transits committed before are used; one pulse per transit.
@@ -413,7 +413,7 @@ class SetPass:
         return res
 
     def priors(self, res):
-        """The per-pulse filter's prior at every pulse: the posterior of the last associated pulse before
+        """The filter's prior at every pulse: the posterior of the last associated pulse before
         it (or the set's initial state) plus ``Q dt``."""
         idx = res["idx"]
         m = np.searchsorted(idx, np.arange(self.N), side="left") - 1       # last association strictly before

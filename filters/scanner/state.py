@@ -6,8 +6,8 @@ angles ``xi1_deg``, ``xi2_deg``, the azimuth Taylor terms of :data:`CHAIN` *abou
 ones a prefix of the chain; the fixed tail keeps its value and is carried along exactly) and the slit angles.
 Over ``dt`` the azimuth terms follow the Taylor shift (:func:`taylor_shift`, exact for the cubic azimuth), the
 axis and slit angles are random walks (:class:`ProcessNoise`; the axis default is the report's drift, 14 arcmin
-in 28 days). Shared by both engines, the per-pulse :mod:`~spintrack.filters.scanner.filter` and the batched
-:mod:`~spintrack.filters.scanner.scan_engine`; docs/sequential.md has the model.
+in 28 days). Used by the tracking engine, :mod:`~spintrack.filters.scanner.scan_engine`; docs/sequential.md has the
+model.
 """
 from __future__ import annotations
 
