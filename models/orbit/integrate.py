@@ -8,8 +8,9 @@ integrated together by one explicit Runge-Kutta scheme in jax:
 
 - **scheme**: the 12-stage, 8th-order method of Dormand & Prince as tuned
   by Hairer (DOP853; Hairer, Norsett & Wanner, *Solving ODEs I*, 2nd ed.,
-  Sec. II.10).  The coefficients are read from scipy
-  (``scipy.integrate._ivp.dop853_coefficients``), not retyped; the step is
+  Sec. II.10; Prince & Dormand, J. Comput. Appl. Math. 7 (1981) 67-75).
+  The coefficients are the project's transcription of Hairer's published
+  ``dop853.f`` (:mod:`spintrack.models.orbit.dop853_tableau`); the step is
   fixed (no error control), so the result is a smooth function of the
   initial state and jax can differentiate it.
 - **step**: 300 s for GEO (``GEO_STEP_S``).  Measured over one sidereal
@@ -38,9 +39,8 @@ from __future__ import annotations
 from functools import partial
 from typing import NamedTuple
 
-import numpy as np
-
 from spintrack.models.jaxconfig import jax, jnp
+from spintrack.models.orbit import dop853_tableau
 
 __all__ = [
     "GEO_STEP_S",
@@ -56,15 +56,7 @@ __all__ = [
 GEO_STEP_S = 300.0
 
 
-def _dop853_tableau():
-    from scipy.integrate._ivp import dop853_coefficients as dop
-
-    n = dop.N_STAGES  # 12
-    return (np.asarray(dop.A[:n, :n], dtype=np.float64), np.asarray(dop.B, dtype=np.float64),
-            np.asarray(dop.C[:n], dtype=np.float64))
-
-
-_A, _B, _C = _dop853_tableau()
+_A, _B, _C = dop853_tableau.A, dop853_tableau.B, dop853_tableau.C
 
 
 def _rk8_stages(f, t, y, h):
