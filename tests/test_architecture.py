@@ -199,3 +199,27 @@ def test_module_and_function_sizes():
                 if n > 110 and "# Long because:" not in head:
                     bad.append(f"{path.relative_to(ROOT)}:{node.lineno}: {node.name} is {n} lines")
     assert not bad, "\n".join(bad)
+
+
+def _private(name: str) -> bool:
+    return name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
+
+
+def test_no_private_module_of_another_library_is_imported():
+    """Only public modules of real dependencies (issue 17): no ``scipy.integrate._ivp``, ``jax._src``,
+    ``skyfield._...``, nor ``from lib import _name``; the project's own underscore names are its own."""
+    bad = []
+    for name, path in MODULES.items():
+        for node in ast.walk(ast.parse(path.read_text(), filename=str(path))):
+            if isinstance(node, ast.Import):
+                mods = [(a.name, None) for a in node.names]
+            elif isinstance(node, ast.ImportFrom) and not node.level:
+                mods = [(node.module or "", a.name) for a in node.names]
+            else:
+                continue
+            for mod, item in mods:
+                if mod.split(".")[0] == "spintrack":
+                    continue
+                if any(map(_private, mod.split("."))) or (item is not None and _private(item)):
+                    bad.append(f"{name}:{node.lineno}: {mod}{'' if item is None else ' import ' + item}")
+    assert not bad, bad
