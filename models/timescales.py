@@ -9,9 +9,13 @@ at an offset frequency and stepped by fractions of a second, and
     TAI - UTC = A + (MJD - B) * C   seconds          (MJD of the UTC instant)
 
 with the coefficients of the USNO/BIH table ``tai-utc.dat``
-(https://maia.usno.navy.mil/ser7/tai-utc.dat, rows 1961 JAN 1 .. 1968 FEB 1,
-copied below).  Times are then built with ``ts.tai_jd(whole, fraction)``,
-so TT = TAI + 32.184 s.
+(https://maia.usno.navy.mil/ser7/tai-utc.dat, rows 1961 JAN 1 .. 1968 FEB 1).
+The values come from ERFA's ``eraDat`` (pyerfa ``erfa.dat(iy, im, id, fd)``,
+https://pyerfa.readthedocs.io; its reference 1 is that file), the maintained
+copy of the table: given the UTC calendar date and the fraction of the day it
+returns TAI - UTC in seconds, the rate term evaluated at the UTC instant.
+Times are then built with ``ts.tai_jd(whole, fraction)``, so
+TT = TAI + 32.184 s.
 
 Meaning of ``seconds_after``: elapsed SI (TAI) seconds after the epoch
 instant, TAI(t) = TAI(epoch) + t.  A 1968 ground clock that counted UTC
@@ -28,6 +32,7 @@ from __future__ import annotations
 import re
 from datetime import datetime, timedelta, timezone
 
+import erfa
 import numpy as np
 
 __all__ = [
@@ -35,33 +40,13 @@ __all__ = [
     "tai_minus_utc_s",
     "time_from_utc",
     "utc_iso",
-    "RUBBER_UTC_TABLE",
 ]
 
 DAY_S = 86400.0
 MJD_ZERO_JD = 2400000.5
 MJD_1972 = 41317  # 1972 JAN 1 = JD 2441317.5: TAI - UTC = 10 s exactly from here on
 
-# tai-utc.dat (USNO), 1961 JAN 1 .. 1968 FEB 1:
-#   (first UTC MJD of the row, A seconds, B MJD, C seconds per day)
-RUBBER_UTC_TABLE = np.array(
-    [
-        (37300.0, 1.4228180, 37300.0, 0.001296),   # 1961 JAN  1
-        (37512.0, 1.3728180, 37300.0, 0.001296),   # 1961 AUG  1
-        (37665.0, 1.8458580, 37665.0, 0.0011232),  # 1962 JAN  1
-        (38334.0, 1.9458580, 37665.0, 0.0011232),  # 1963 NOV  1
-        (38395.0, 3.2401300, 38761.0, 0.001296),   # 1964 JAN  1
-        (38486.0, 3.3401300, 38761.0, 0.001296),   # 1964 APR  1
-        (38639.0, 3.4401300, 38761.0, 0.001296),   # 1964 SEP  1
-        (38761.0, 3.5401300, 38761.0, 0.001296),   # 1965 JAN  1
-        (38820.0, 3.6401300, 38761.0, 0.001296),   # 1965 MAR  1
-        (38942.0, 3.7401300, 38761.0, 0.001296),   # 1965 JUL  1
-        (39004.0, 3.8401300, 38761.0, 0.001296),   # 1965 SEP  1
-        (39126.0, 4.3131700, 39126.0, 0.002592),   # 1966 JAN  1
-        (39887.0, 4.2131700, 39126.0, 0.002592),   # 1968 FEB  1
-    ],
-    dtype=np.float64,
-)
+MJD_1961 = 37300  # 1961 JAN 1: the first row of tai-utc.dat; earlier UTC is refused
 
 _TS = None
 
@@ -83,17 +68,27 @@ def _mjd_of_date(year: int, month: int, day: int) -> int:
     return (datetime(year, month, day) - datetime(1858, 11, 17)).days
 
 
-def _rubber_row(utc_mjd):
-    """Row index in ``RUBBER_UTC_TABLE`` for UTC MJD values (before 1972)."""
-    utc_mjd = np.asarray(utc_mjd, dtype=np.float64)
-    if np.any(utc_mjd < RUBBER_UTC_TABLE[0, 0]):
+def _rubber_tai_minus_utc(utc_mjd_day, utc_seconds):
+    """TAI - UTC (s) of rubber-second UTC at UTC MJD day ``utc_mjd_day`` + ``utc_seconds``.
+
+    ``erfa.dat`` (ERFA ``eraDat``, tai-utc.dat rows) at the UTC calendar date
+    and fraction of day.  Seconds outside [0, 86400) move to the next or
+    previous day (a pre-1972 ``23:59:60.x`` is the next day's ``00:00:00.x``).
+    Instants at or after 1972-01-01 UTC get the value at the last instant of
+    1971 (9.892242 s), the rubber formula's end, as the inverse in
+    :func:`utc_iso` needs.  Scalars or arrays.
+    """
+    day = np.asarray(utc_mjd_day, dtype=np.float64)
+    sec = np.asarray(utc_seconds, dtype=np.float64)
+    extra = np.floor(sec / DAY_S)
+    day, fd = day + extra, (sec - extra * DAY_S) / DAY_S
+    if np.any(day < MJD_1961):
         raise ValueError("UTC before 1961-01-01 is not defined (tai-utc.dat starts there)")
-    return np.searchsorted(RUBBER_UTC_TABLE[:, 0], utc_mjd, side="right") - 1
-
-
-def _rubber_tai_minus_utc(utc_mjd):
-    row = RUBBER_UTC_TABLE[_rubber_row(utc_mjd)]
-    return row[..., 1] + (np.asarray(utc_mjd) - row[..., 2]) * row[..., 3]
+    late = day >= MJD_1972
+    day = np.where(late, MJD_1972 - 1, day)
+    fd = np.where(late, 1.0, np.clip(fd, 0.0, 1.0))  # clip: rounding of sec - extra * DAY_S
+    iy, im, iday, _ = erfa.jd2cal(MJD_ZERO_JD, day)
+    return erfa.dat(iy, im, iday, fd)
 
 
 _ISO = re.compile(
@@ -132,14 +127,14 @@ def _utc_parts(epoch):
 def tai_minus_utc_s(utc) -> float:
     """TAI - UTC in seconds at a UTC instant (``datetime`` or ISO string).
 
-    Before 1972: the tai-utc.dat formula (module docstring).  From 1972:
+    Before 1972: the tai-utc.dat formula via ``erfa.dat`` (module docstring).  From 1972:
     skyfield's leap-second table (integer seconds).
     """
     y, mo, d, h, mi, s = _utc_parts(utc)
     mjd = _mjd_of_date(y, mo, d)
     sod = h * 3600.0 + mi * 60.0 + s
     if mjd < MJD_1972:
-        return float(_rubber_tai_minus_utc(mjd + sod / DAY_S))
+        return float(_rubber_tai_minus_utc(mjd, sod))
     t = timescale().utc(y, mo, d, h, mi, s)
     # TAI Julian date minus UTC Julian date, kept as whole + fraction.
     whole_utc = mjd + MJD_ZERO_JD
@@ -164,7 +159,7 @@ def time_from_utc(epoch_iso, seconds_after=0.0):
     mjd = _mjd_of_date(y, mo, d)
     sod = h * 3600.0 + mi * 60.0 + s
     if mjd < MJD_1972:
-        tai_minus_utc = float(_rubber_tai_minus_utc(mjd + sod / DAY_S))
+        tai_minus_utc = float(_rubber_tai_minus_utc(mjd, sod))
         whole = np.float64(mjd + MJD_ZERO_JD)
         fraction = (sod + tai_minus_utc + dt_s) / DAY_S
         if dt_s.ndim:
@@ -193,8 +188,8 @@ def _format_utc(mjd_day, sod):
 def utc_iso(time):
     """UTC ISO-8601 string(s) with microseconds, e.g. ``1968-09-25T02:55:26.000000Z``.
 
-    Inverse of :func:`time_from_utc`, using the same rubber-second table
-    before 1972 (skyfield's own ``utc_iso`` would be off by up to 8.6 s there).
+    Inverse of :func:`time_from_utc`, using the same rubber-second values
+    (``erfa.dat``) before 1972 (skyfield's own ``utc_iso`` would be off by up to 8.6 s there).
     """
     whole = np.atleast_1d(np.asarray(time.whole, dtype=np.float64))
     tai_fraction = np.atleast_1d(np.asarray(time.tai_fraction, dtype=np.float64))
@@ -214,8 +209,7 @@ def utc_iso(time):
             # Fixed point: TAI - UTC depends on UTC only through C ~ 3e-8 s/s.
             offset = 10.0
             for _ in range(3):
-                utc_mjd = min(tai_mjd[i] - offset / DAY_S, MJD_1972 - 1e-12)
-                offset = float(_rubber_tai_minus_utc(utc_mjd))
+                offset = float(_rubber_tai_minus_utc(day[i], sec[i] - offset))
             d_i, s_i = day[i], sec[i] - offset
             if s_i < 0.0:
                 d_i, s_i = d_i - 1, s_i + DAY_S
