@@ -68,27 +68,73 @@ def _mjd_of_date(year: int, month: int, day: int) -> int:
     return (datetime(year, month, day) - datetime(1858, 11, 17)).days
 
 
-def _rubber_tai_minus_utc(utc_mjd_day, utc_seconds):
-    """TAI - UTC (s) of rubber-second UTC at UTC MJD day ``utc_mjd_day`` + ``utc_seconds``.
+def _rubber_coefficients(utc_mjd_day):
+    """(a, b) with TAI - UTC = a + b * fd seconds through UTC MJD day ``utc_mjd_day``.
 
-    ``erfa.dat`` (ERFA ``eraDat``, tai-utc.dat rows) at the UTC calendar date
-    and fraction of day.  Seconds outside [0, 86400) move to the next or
-    previous day (a pre-1972 ``23:59:60.x`` is the next day's ``00:00:00.x``).
-    Instants at or after 1972-01-01 UTC get the value at the last instant of
-    1971 (9.892242 s), the rubber formula's end, as the inverse in
-    :func:`utc_iso` needs.  Scalars or arrays.
+    ``erfa.dat`` (ERFA ``eraDat``, tai-utc.dat rows) at fraction of day 0 and 1:
+    before 1972 every step and rate change falls at 0h UTC, so one row holds
+    for the whole day and ``b`` is its C (s per day).  Scalars or arrays.
+    """
+    day = np.asarray(utc_mjd_day, dtype=np.float64)
+    if np.any(day < MJD_1961):
+        raise ValueError("UTC before 1961-01-01 is not defined (tai-utc.dat starts there)")
+    iy, im, iday, _ = erfa.jd2cal(MJD_ZERO_JD, day)
+    a = erfa.dat(iy, im, iday, 0.0)
+    return a, erfa.dat(iy, im, iday, 1.0) - a
+
+
+def _rubber_tai_minus_utc(utc_mjd_day, utc_seconds):
+    """TAI - UTC (s) at UTC MJD day ``utc_mjd_day`` + ``utc_seconds`` (before 1972).
+
+    ``erfa.dat`` at the UTC calendar date and fraction of day, i.e. the rate
+    term at the UTC instant.  Seconds outside [0, 86400) move to the next or
+    previous day (so a pre-1972 ``23:59:60.x`` reads as the next day's
+    ``00:00:00.x``).  Scalars or arrays.
     """
     day = np.asarray(utc_mjd_day, dtype=np.float64)
     sec = np.asarray(utc_seconds, dtype=np.float64)
     extra = np.floor(sec / DAY_S)
-    day, fd = day + extra, (sec - extra * DAY_S) / DAY_S
+    day, fd = day + extra, np.clip((sec - extra * DAY_S) / DAY_S, 0.0, 1.0)
     if np.any(day < MJD_1961):
         raise ValueError("UTC before 1961-01-01 is not defined (tai-utc.dat starts there)")
-    late = day >= MJD_1972
-    day = np.where(late, MJD_1972 - 1, day)
-    fd = np.where(late, 1.0, np.clip(fd, 0.0, 1.0))  # clip: rounding of sec - extra * DAY_S
     iy, im, iday, _ = erfa.jd2cal(MJD_ZERO_JD, day)
     return erfa.dat(iy, im, iday, fd)
+
+
+def _rubber_utc_from_tai(tai_day, tai_seconds):
+    """UTC (MJD day, seconds of day) at TAI MJD day + seconds, for UTC before 1972.
+
+    Solves TAI = UTC + a + b * UTC/86400 on each UTC date that can hold the
+    instant (the TAI date and the day before: TAI - UTC is 1.4 to 9.9 s) and
+    keeps the solution that falls inside its date.  Around a step two cases
+    need a rule, because the steps fall at 0h UTC:
+
+    * TAI - UTC decreased (1961 AUG 1: -0.05 s, 1968 FEB 1: -0.1 s): UTC
+      jumped ahead and the readings just before 0h were skipped, so both dates
+      give a solution; the later one is the UTC that was read.
+    * TAI - UTC increased (+0.1 s steps, +0.107758 s at 1972 JAN 1): UTC was
+      set back and the readings just before 0h repeat; :func:`time_from_utc`
+      maps those readings to their first occurrence, and an instant of the
+      second occurrence gets the reading of the new row (TAI - its a).
+
+    A solution within 1e-9 s of 0h counts as that day (float64 keeps TAI to
+    about 1e-11 s), so a row's first instant reads as that row.
+    """
+    day = np.asarray(tai_day, dtype=np.float64)
+    sec = np.asarray(tai_seconds, dtype=np.float64)
+    a0, b0 = _rubber_coefficients(day)
+    u0 = (sec - a0) / (1.0 + b0 / DAY_S)          # on the TAI date
+    ok0 = u0 >= -1e-9
+    prev = np.maximum(day - 1.0, MJD_1961)           # clamp only to evaluate; masked below
+    a1, b1 = _rubber_coefficients(prev)
+    u1 = (sec + DAY_S - a1) / (1.0 + b1 / DAY_S)   # on the day before
+    ok1 = (day - 1.0 >= MJD_1961) & (u1 < DAY_S)
+    if np.any(~ok0 & (day - 1.0 < MJD_1961)):
+        raise ValueError("UTC before 1961-01-01 is not defined (tai-utc.dat starts there)")
+    # neither (second occurrence of repeated readings): the new row, read on the day before
+    utc_day = np.where(ok0, day, day - 1.0)
+    utc_sec = np.where(ok0, np.maximum(u0, 0.0), np.where(ok1, u1, u0 + DAY_S))
+    return utc_day, utc_sec
 
 
 _ISO = re.compile(
@@ -174,15 +220,9 @@ def time_from_utc(epoch_iso, seconds_after=0.0):
 
 def _format_utc(mjd_day, sod):
     base = datetime(1858, 11, 17) + timedelta(days=int(mjd_day))
-    usec = int(round(float(sod) * 1e6))
-    leap = 0
-    if usec >= 86_400_000_000:  # only inside a leap second (after 1972)
-        leap, usec = 1, usec - 1_000_000
-    stamp = base + timedelta(microseconds=usec)
-    text = stamp.strftime("%Y-%m-%dT%H:%M:%S.%f")
-    if leap:
-        text = text[:17] + "60" + text[19:]
-    return text + "Z"
+    # Only rubber-second UTC comes here (no leap seconds): 86400 s rounds into the next day.
+    stamp = base + timedelta(microseconds=int(round(float(sod) * 1e6)))
+    return stamp.strftime("%Y-%m-%dT%H:%M:%S.%f") + "Z"
 
 
 def utc_iso(time):
@@ -204,16 +244,12 @@ def utc_iso(time):
     early = tai_mjd < MJD_1972 + 10.0 / DAY_S
     out = []
     skyfield_iso = None
+    if np.any(early):
+        utc_day, utc_sec = _rubber_utc_from_tai(day[early], sec[early])
+        rubber = iter(zip(utc_day, utc_sec))
     for i in range(whole.size):
         if early[i]:
-            # Fixed point: TAI - UTC depends on UTC only through C ~ 3e-8 s/s.
-            offset = 10.0
-            for _ in range(3):
-                offset = float(_rubber_tai_minus_utc(day[i], sec[i] - offset))
-            d_i, s_i = day[i], sec[i] - offset
-            if s_i < 0.0:
-                d_i, s_i = d_i - 1, s_i + DAY_S
-            out.append(_format_utc(d_i, s_i))
+            out.append(_format_utc(*next(rubber)))
         else:
             if skyfield_iso is None:
                 iso = time.utc_iso(places=6)
