@@ -174,7 +174,7 @@ def tai_minus_utc_s(utc) -> float:
     """TAI - UTC in seconds at a UTC instant (``datetime`` or ISO string).
 
     Before 1972: the tai-utc.dat formula via ``erfa.dat`` (module docstring).  From 1972:
-    skyfield's leap-second table (integer seconds).
+    skyfield's leap-second table (integer seconds, returned exactly).
     """
     y, mo, d, h, mi, s = _utc_parts(utc)
     mjd = _mjd_of_date(y, mo, d)
@@ -182,9 +182,10 @@ def tai_minus_utc_s(utc) -> float:
     if mjd < MJD_1972:
         return float(_rubber_tai_minus_utc(mjd, sod))
     t = timescale().utc(y, mo, d, h, mi, s)
-    # TAI Julian date minus UTC Julian date, kept as whole + fraction.
+    # TAI Julian date minus UTC Julian date, kept as whole + fraction; from 1972 on
+    # TAI - UTC is a whole number of seconds, so the float64 rounding (~1e-11 s) is removed.
     whole_utc = mjd + MJD_ZERO_JD
-    return float((t.whole - whole_utc) * DAY_S + (t.tai_fraction * DAY_S - sod))
+    return float(round((t.whole - whole_utc) * DAY_S + (t.tai_fraction * DAY_S - sod)))
 
 
 def time_from_utc(epoch_iso, seconds_after=0.0):
