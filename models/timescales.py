@@ -231,6 +231,9 @@ def utc_iso(time):
 
     Inverse of :func:`time_from_utc`, using the same rubber-second values
     (``erfa.dat``) before 1972 (skyfield's own ``utc_iso`` would be off by up to 8.6 s there).
+    Around a pre-1972 step the reading is the one a UTC clock showed
+    (:func:`_rubber_utc_from_tai`): skipped readings are never returned,
+    repeated ones are returned for both occurrences.
     """
     whole = np.atleast_1d(np.asarray(time.whole, dtype=np.float64))
     tai_fraction = np.atleast_1d(np.asarray(time.tai_fraction, dtype=np.float64))
