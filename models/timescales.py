@@ -9,9 +9,13 @@ at an offset frequency and stepped by fractions of a second, and
     TAI - UTC = A + (MJD - B) * C   seconds          (MJD of the UTC instant)
 
 with the coefficients of the USNO/BIH table ``tai-utc.dat``
-(https://maia.usno.navy.mil/ser7/tai-utc.dat, rows 1961 JAN 1 .. 1968 FEB 1,
-copied below).  Times are then built with ``ts.tai_jd(whole, fraction)``,
-so TT = TAI + 32.184 s.
+(https://maia.usno.navy.mil/ser7/tai-utc.dat, rows 1961 JAN 1 .. 1968 FEB 1).
+The values come from ERFA's ``eraDat`` (pyerfa ``erfa.dat(iy, im, id, fd)``,
+https://pyerfa.readthedocs.io; its reference 1 is that file), the maintained
+copy of the table: given the UTC calendar date and the fraction of the day it
+returns TAI - UTC in seconds, the rate term evaluated at the UTC instant.
+Times are then built with ``ts.tai_jd(whole, fraction)``, so
+TT = TAI + 32.184 s.
 
 Meaning of ``seconds_after``: elapsed SI (TAI) seconds after the epoch
 instant, TAI(t) = TAI(epoch) + t.  A 1968 ground clock that counted UTC
@@ -28,6 +32,7 @@ from __future__ import annotations
 import re
 from datetime import datetime, timedelta, timezone
 
+import erfa
 import numpy as np
 
 __all__ = [
@@ -35,33 +40,13 @@ __all__ = [
     "tai_minus_utc_s",
     "time_from_utc",
     "utc_iso",
-    "RUBBER_UTC_TABLE",
 ]
 
 DAY_S = 86400.0
 MJD_ZERO_JD = 2400000.5
 MJD_1972 = 41317  # 1972 JAN 1 = JD 2441317.5: TAI - UTC = 10 s exactly from here on
 
-# tai-utc.dat (USNO), 1961 JAN 1 .. 1968 FEB 1:
-#   (first UTC MJD of the row, A seconds, B MJD, C seconds per day)
-RUBBER_UTC_TABLE = np.array(
-    [
-        (37300.0, 1.4228180, 37300.0, 0.001296),   # 1961 JAN  1
-        (37512.0, 1.3728180, 37300.0, 0.001296),   # 1961 AUG  1
-        (37665.0, 1.8458580, 37665.0, 0.0011232),  # 1962 JAN  1
-        (38334.0, 1.9458580, 37665.0, 0.0011232),  # 1963 NOV  1
-        (38395.0, 3.2401300, 38761.0, 0.001296),   # 1964 JAN  1
-        (38486.0, 3.3401300, 38761.0, 0.001296),   # 1964 APR  1
-        (38639.0, 3.4401300, 38761.0, 0.001296),   # 1964 SEP  1
-        (38761.0, 3.5401300, 38761.0, 0.001296),   # 1965 JAN  1
-        (38820.0, 3.6401300, 38761.0, 0.001296),   # 1965 MAR  1
-        (38942.0, 3.7401300, 38761.0, 0.001296),   # 1965 JUL  1
-        (39004.0, 3.8401300, 38761.0, 0.001296),   # 1965 SEP  1
-        (39126.0, 4.3131700, 39126.0, 0.002592),   # 1966 JAN  1
-        (39887.0, 4.2131700, 39126.0, 0.002592),   # 1968 FEB  1
-    ],
-    dtype=np.float64,
-)
+MJD_1961 = 37300  # 1961 JAN 1: the first row of tai-utc.dat; earlier UTC is refused
 
 _TS = None
 
@@ -83,17 +68,73 @@ def _mjd_of_date(year: int, month: int, day: int) -> int:
     return (datetime(year, month, day) - datetime(1858, 11, 17)).days
 
 
-def _rubber_row(utc_mjd):
-    """Row index in ``RUBBER_UTC_TABLE`` for UTC MJD values (before 1972)."""
-    utc_mjd = np.asarray(utc_mjd, dtype=np.float64)
-    if np.any(utc_mjd < RUBBER_UTC_TABLE[0, 0]):
+def _rubber_coefficients(utc_mjd_day):
+    """(a, b) with TAI - UTC = a + b * fd seconds through UTC MJD day ``utc_mjd_day``.
+
+    ``erfa.dat`` (ERFA ``eraDat``, tai-utc.dat rows) at fraction of day 0 and 1:
+    before 1972 every step and rate change falls at 0h UTC, so one row holds
+    for the whole day and ``b`` is its C (s per day).  Scalars or arrays.
+    """
+    day = np.asarray(utc_mjd_day, dtype=np.float64)
+    if np.any(day < MJD_1961):
         raise ValueError("UTC before 1961-01-01 is not defined (tai-utc.dat starts there)")
-    return np.searchsorted(RUBBER_UTC_TABLE[:, 0], utc_mjd, side="right") - 1
+    iy, im, iday, _ = erfa.jd2cal(MJD_ZERO_JD, day)
+    a = erfa.dat(iy, im, iday, 0.0)
+    return a, erfa.dat(iy, im, iday, 1.0) - a
 
 
-def _rubber_tai_minus_utc(utc_mjd):
-    row = RUBBER_UTC_TABLE[_rubber_row(utc_mjd)]
-    return row[..., 1] + (np.asarray(utc_mjd) - row[..., 2]) * row[..., 3]
+def _rubber_tai_minus_utc(utc_mjd_day, utc_seconds):
+    """TAI - UTC (s) at UTC MJD day ``utc_mjd_day`` + ``utc_seconds`` (before 1972).
+
+    ``erfa.dat`` at the UTC calendar date and fraction of day, i.e. the rate
+    term at the UTC instant.  Seconds outside [0, 86400) move to the next or
+    previous day (so a pre-1972 ``23:59:60.x`` reads as the next day's
+    ``00:00:00.x``).  Scalars or arrays.
+    """
+    day = np.asarray(utc_mjd_day, dtype=np.float64)
+    sec = np.asarray(utc_seconds, dtype=np.float64)
+    extra = np.floor(sec / DAY_S)
+    day, fd = day + extra, np.clip((sec - extra * DAY_S) / DAY_S, 0.0, 1.0)
+    if np.any(day < MJD_1961):
+        raise ValueError("UTC before 1961-01-01 is not defined (tai-utc.dat starts there)")
+    iy, im, iday, _ = erfa.jd2cal(MJD_ZERO_JD, day)
+    return erfa.dat(iy, im, iday, fd)
+
+
+def _rubber_utc_from_tai(tai_day, tai_seconds):
+    """UTC (MJD day, seconds of day) at TAI MJD day + seconds, for UTC before 1972.
+
+    Solves TAI = UTC + a + b * UTC/86400 on each UTC date that can hold the
+    instant (the TAI date and the day before: TAI - UTC is 1.4 to 9.9 s) and
+    keeps the solution that falls inside its date.  Around a step two cases
+    need a rule, because the steps fall at 0h UTC:
+
+    * TAI - UTC decreased (1961 AUG 1: -0.05 s, 1968 FEB 1: -0.1 s): UTC
+      jumped ahead and the readings just before 0h were skipped, so both dates
+      give a solution; the later one is the UTC that was read.
+    * TAI - UTC increased (+0.1 s steps, +0.107758 s at 1972 JAN 1): UTC was
+      set back and the readings just before 0h repeat; :func:`time_from_utc`
+      maps those readings to their first occurrence, and an instant of the
+      second occurrence gets the reading of the new row (TAI - its a).
+
+    A solution within 1e-9 s of 0h counts as that day (float64 keeps TAI to
+    about 1e-11 s), so a row's first instant reads as that row.
+    """
+    day = np.asarray(tai_day, dtype=np.float64)
+    sec = np.asarray(tai_seconds, dtype=np.float64)
+    a0, b0 = _rubber_coefficients(day)
+    u0 = (sec - a0) / (1.0 + b0 / DAY_S)          # on the TAI date
+    ok0 = u0 >= -1e-9
+    prev = np.maximum(day - 1.0, MJD_1961)           # clamp only to evaluate; masked below
+    a1, b1 = _rubber_coefficients(prev)
+    u1 = (sec + DAY_S - a1) / (1.0 + b1 / DAY_S)   # on the day before
+    ok1 = (day - 1.0 >= MJD_1961) & (u1 < DAY_S)
+    if np.any(~ok0 & (day - 1.0 < MJD_1961)):
+        raise ValueError("UTC before 1961-01-01 is not defined (tai-utc.dat starts there)")
+    # neither (second occurrence of repeated readings): the new row, read on the day before
+    utc_day = np.where(ok0, day, day - 1.0)
+    utc_sec = np.where(ok0, np.maximum(u0, 0.0), np.where(ok1, u1, u0 + DAY_S))
+    return utc_day, utc_sec
 
 
 _ISO = re.compile(
@@ -132,18 +173,19 @@ def _utc_parts(epoch):
 def tai_minus_utc_s(utc) -> float:
     """TAI - UTC in seconds at a UTC instant (``datetime`` or ISO string).
 
-    Before 1972: the tai-utc.dat formula (module docstring).  From 1972:
-    skyfield's leap-second table (integer seconds).
+    Before 1972: the tai-utc.dat formula via ``erfa.dat`` (module docstring).  From 1972:
+    skyfield's leap-second table (integer seconds, returned exactly).
     """
     y, mo, d, h, mi, s = _utc_parts(utc)
     mjd = _mjd_of_date(y, mo, d)
     sod = h * 3600.0 + mi * 60.0 + s
     if mjd < MJD_1972:
-        return float(_rubber_tai_minus_utc(mjd + sod / DAY_S))
+        return float(_rubber_tai_minus_utc(mjd, sod))
     t = timescale().utc(y, mo, d, h, mi, s)
-    # TAI Julian date minus UTC Julian date, kept as whole + fraction.
+    # TAI Julian date minus UTC Julian date, kept as whole + fraction; from 1972 on
+    # TAI - UTC is a whole number of seconds, so the float64 rounding (~1e-11 s) is removed.
     whole_utc = mjd + MJD_ZERO_JD
-    return float((t.whole - whole_utc) * DAY_S + (t.tai_fraction * DAY_S - sod))
+    return float(round((t.whole - whole_utc) * DAY_S + (t.tai_fraction * DAY_S - sod)))
 
 
 def time_from_utc(epoch_iso, seconds_after=0.0):
@@ -164,7 +206,7 @@ def time_from_utc(epoch_iso, seconds_after=0.0):
     mjd = _mjd_of_date(y, mo, d)
     sod = h * 3600.0 + mi * 60.0 + s
     if mjd < MJD_1972:
-        tai_minus_utc = float(_rubber_tai_minus_utc(mjd + sod / DAY_S))
+        tai_minus_utc = float(_rubber_tai_minus_utc(mjd, sod))
         whole = np.float64(mjd + MJD_ZERO_JD)
         fraction = (sod + tai_minus_utc + dt_s) / DAY_S
         if dt_s.ndim:
@@ -179,22 +221,19 @@ def time_from_utc(epoch_iso, seconds_after=0.0):
 
 def _format_utc(mjd_day, sod):
     base = datetime(1858, 11, 17) + timedelta(days=int(mjd_day))
-    usec = int(round(float(sod) * 1e6))
-    leap = 0
-    if usec >= 86_400_000_000:  # only inside a leap second (after 1972)
-        leap, usec = 1, usec - 1_000_000
-    stamp = base + timedelta(microseconds=usec)
-    text = stamp.strftime("%Y-%m-%dT%H:%M:%S.%f")
-    if leap:
-        text = text[:17] + "60" + text[19:]
-    return text + "Z"
+    # Only rubber-second UTC comes here (no leap seconds): 86400 s rounds into the next day.
+    stamp = base + timedelta(microseconds=int(round(float(sod) * 1e6)))
+    return stamp.strftime("%Y-%m-%dT%H:%M:%S.%f") + "Z"
 
 
 def utc_iso(time):
     """UTC ISO-8601 string(s) with microseconds, e.g. ``1968-09-25T02:55:26.000000Z``.
 
-    Inverse of :func:`time_from_utc`, using the same rubber-second table
-    before 1972 (skyfield's own ``utc_iso`` would be off by up to 8.6 s there).
+    Inverse of :func:`time_from_utc`, using the same rubber-second values
+    (``erfa.dat``) before 1972 (skyfield's own ``utc_iso`` would be off by up to 8.6 s there).
+    Around a pre-1972 step the reading is the one a UTC clock showed
+    (:func:`_rubber_utc_from_tai`): skipped readings are never returned,
+    repeated ones are returned for both occurrences.
     """
     whole = np.atleast_1d(np.asarray(time.whole, dtype=np.float64))
     tai_fraction = np.atleast_1d(np.asarray(time.tai_fraction, dtype=np.float64))
@@ -209,17 +248,12 @@ def utc_iso(time):
     early = tai_mjd < MJD_1972 + 10.0 / DAY_S
     out = []
     skyfield_iso = None
+    if np.any(early):
+        utc_day, utc_sec = _rubber_utc_from_tai(day[early], sec[early])
+        rubber = iter(zip(utc_day, utc_sec))
     for i in range(whole.size):
         if early[i]:
-            # Fixed point: TAI - UTC depends on UTC only through C ~ 3e-8 s/s.
-            offset = 10.0
-            for _ in range(3):
-                utc_mjd = min(tai_mjd[i] - offset / DAY_S, MJD_1972 - 1e-12)
-                offset = float(_rubber_tai_minus_utc(utc_mjd))
-            d_i, s_i = day[i], sec[i] - offset
-            if s_i < 0.0:
-                d_i, s_i = d_i - 1, s_i + DAY_S
-            out.append(_format_utc(d_i, s_i))
+            out.append(_format_utc(*next(rubber)))
         else:
             if skyfield_iso is None:
                 iso = time.utc_iso(places=6)
