@@ -91,6 +91,46 @@ def test_config_bundled_files_load():
         assert config.search.period_min_s < config.search.period_max_s
 
 
+def test_version_prints_the_installed_distribution_version(capsys):
+    """The reference: the installed distribution's metadata (pip's record of pyproject's version)."""
+    from importlib.metadata import version
+
+    assert main(["--version"]) == 0
+    assert capsys.readouterr().out == f"spintrack {version('spintrack')}\n"
+    out = subprocess.run([sys.executable, "-m", "spintrack", "--version"], capture_output=True, text=True, check=True)
+    assert out.stdout == f"spintrack {version('spintrack')}\n"
+
+
+def test_bundled_configuration_names_work_from_any_directory(tmp_path, monkeypatch, capsys):
+    """--config ats3-scns is data/sensors/ats3-scns.toml (the reference: that file, read by path)."""
+    monkeypatch.chdir(tmp_path)
+    names = sorted(p.stem for p in (ROOT / "data" / "sensors").glob("*.toml"))
+    assert {"ats3-scns", "explorer11"} <= set(names)
+    for name in names:
+        by_path = load_config(ROOT / "data" / "sensors" / f"{name}.toml")
+        for spelled in (name, f"{name}.toml"):
+            by_name = load_config(spelled)
+            assert Path(by_name.path).resolve() == (ROOT / "data" / "sensors" / f"{name}.toml").resolve()
+            assert by_name.sensor == by_path.sensor and by_name.search == by_path.search
+    # a file of that name in the current directory wins over the bundled one
+    Path("ats3-scns.toml").write_text('[sensor]\ntype = "slit-scanner"\ngamma_deg = -11.0\n')
+    assert load_config("ats3-scns.toml").sensor.gamma_deg == -11.0
+    assert load_config("ats3-scns").sensor.gamma_deg == -11.102
+    # a command: identify a simulated tape with the bundled name, from the temporary directory
+    assert main(["simulate", "ats3-day269", "--seed", "1", "--sets", "1", "--quiet", "--out", "t.csv"]) == 0
+    assert main(["identify", "t.csv", "--config", "ats3-scns", "--out", "ids.csv"]) == 0
+    assert Path("ids.csv").is_file()
+    # an unknown name: exit 2, the bundled names listed, nothing written
+    capsys.readouterr()
+    assert main(["identify", "t.csv", "--config", "ats3-scnz", "--out", "bad.csv"]) == 2
+    err = capsys.readouterr().err
+    assert "ats3-scnz" in err and all(name in err for name in names)
+    assert not Path("bad.csv").exists()
+    # a path with a folder is never looked up among the bundled ones
+    with pytest.raises(InputError, match="no such file"):
+        load_config(Path("sub") / "ats3-scns.toml")
+
+
 def test_config_spec_example_accepted():
     spec = (ROOT.parent / "shared" / "spec" / "formats.md")
     if not spec.exists():

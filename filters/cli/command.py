@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from spintrack import __version__
 from spintrack.filters.cli import demo, export, identify, navigate, report, simulate, solve, track
 from spintrack.filters.cli.common import EXIT_FAILURE, EXIT_INPUT, UsageError
 
@@ -24,6 +25,8 @@ def _parser() -> argparse.ArgumentParser:
         description="Attitude of a spinning spacecraft from sensor transit times (ATS-III SCNS).",
         epilog="Formats: docs/formats.md. Examples: docs/cli.md.",
     )
+    parser.add_argument("--version", action="version", version=f"spintrack {__version__}",
+                        help="print the installed version (importlib.metadata) and exit")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND")
     sub.required = True
 

@@ -16,7 +16,7 @@ def register(subparsers) -> None:
                     "(period, folding, triplets, catalog match, verification) and write "
                     "one row per tape row with its source and slit.")
     p.add_argument("tape", help="spintrack-tape/1 file")
-    p.add_argument("--config", required=True, help="configuration TOML (sensor, search, optional apriori)")
+    p.add_argument("--config", required=True, help="configuration TOML (sensor, search, optional apriori), or a bundled one by name (ats3-scns, ...)")
     p.add_argument("--out", required=True, help="output CSV: source,slit per tape row")
     p.add_argument("--per-set", action="store_true", help="identify each data set on its own, as SCAT did")
     p.set_defaults(func=cmd_identify)

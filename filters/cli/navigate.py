@@ -58,7 +58,7 @@ def register(subparsers) -> None:
                     "(seed 001, Chapter 4); labels and per-set attitudes from --truth, else from the tapes "
                     "(identification, then a batch attitude solution per data set).")
     p.add_argument("tapes", nargs="+", help="transit tapes (spintrack-tape/1), one per day")
-    p.add_argument("--config", required=True, help="configuration (TOML)")
+    p.add_argument("--config", required=True, help="configuration (TOML), or a bundled one by name (ats3-scns, ...)")
     p.add_argument("--out", required=True, help="output orbit solution (JSON, spintrack-orbit/1)")
     p.add_argument("--truth", nargs="+",
                    help="per tape, a spintrack-truth/1 with row labels and set_attitudes (default: identify "

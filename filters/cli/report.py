@@ -27,7 +27,7 @@ def register(subparsers) -> None:
     p.add_argument("solution", help="solution (spintrack-solution/1 JSON)")
     p.add_argument("--tape", required=True, help="the tape the solution was computed from (spintrack-tape/1)")
     p.add_argument("--plots", required=True, help="output directory for the PNG figures and report.md")
-    p.add_argument("--config", help="configuration (TOML); default: the one named in the tape's metadata")
+    p.add_argument("--config", help="configuration (TOML, or a bundled name); default: the one named in the tape's metadata")
     p.add_argument("--labels", help="per-row labels CSV (columns source,slit); default: identification")
     p.add_argument("--truth", help="simulation truth (spintrack-truth/1): labels, truth axis and NEES")
     p.add_argument("--no-filter-rerun", action="store_true",

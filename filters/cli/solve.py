@@ -33,7 +33,7 @@ def register(subparsers) -> None:
         description="Identify the transits of a tape (or take labels), solve the attitude and slit "
                     "parameters by weighted least squares on transit times, write spintrack-solution/1.")
     p.add_argument("tape", help="transit tape (spintrack-tape/1)")
-    p.add_argument("--config", required=True, help="configuration (TOML)")
+    p.add_argument("--config", required=True, help="configuration (TOML), or a bundled one by name (ats3-scns, ...)")
     p.add_argument("--out", required=True, help="output solution (JSON, spintrack-solution/1)")
     p.add_argument("--free", help="comma-separated free parameters (overrides [solve] free)")
     p.add_argument("--per-set", action="store_true", help="also solve each data set alone (Tables 3-VI, 4-III)")

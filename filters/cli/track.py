@@ -33,7 +33,7 @@ def register(subparsers) -> None:
         description="Track the attitude pulse by pulse (EKF or UKF), optionally smooth (RTS), write "
                     "spintrack-solution/1 with consistency statistics.")
     p.add_argument("tape", help="transit tape (spintrack-tape/1); '-' reads standard input as rows arrive")
-    p.add_argument("--config", required=True, help="configuration (TOML)")
+    p.add_argument("--config", required=True, help="configuration (TOML), or a bundled one by name (ats3-scns, ...)")
     p.add_argument("--filter", default="ekf", choices=("ekf", "ukf"), help="filter (default ekf)")
     p.add_argument("--out", required=True, help="output solution (JSON)")
     p.add_argument("--stream", action="store_true", help="one JSON line per state update on standard output")

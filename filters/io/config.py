@@ -234,9 +234,37 @@ def parse_config(text: str, path="<string>") -> Config:
     return config
 
 
+def list_configs() -> list[str]:
+    """Names of the bundled configurations (``data/sensors/*.toml``)."""
+    from spintrack.models.paths import data_dir
+
+    return sorted(p.stem for p in (data_dir() / "sensors").glob("*.toml"))
+
+
+def config_path(name_or_path) -> Path:
+    """A configuration file by path, or a bundled one by name.
+
+    A bare name (no folder) that is not an existing file is looked up in the bundled
+    ``data/sensors/``: ``ats3-scns`` or ``ats3-scns.toml`` is ``data/sensors/ats3-scns.toml``.
+
+    >>> config_path("ats3-scns").parent.name
+    'sensors'
+    """
+    from spintrack.models.paths import data_dir
+
+    path = Path(name_or_path)
+    if path.is_file() or len(path.parts) != 1:
+        return path
+    name = path.name[: -len(".toml")] if path.suffix == ".toml" else path.name
+    candidate = data_dir() / "sensors" / f"{name}.toml"
+    if candidate.is_file():
+        return candidate
+    raise InputError(path, None, f"no such file, nor a bundled configuration; bundled: {', '.join(list_configs())}")
+
+
 def load_config(path) -> Config:
-    """Read a configuration file (formats.md section 3)."""
-    path = Path(path)
+    """Read a configuration file (formats.md section 3), or a bundled one by name (:func:`config_path`)."""
+    path = config_path(path)
     try:
         text = path.read_text(encoding="utf-8")
     except FileNotFoundError:
