@@ -4,7 +4,7 @@ VENV   := .venv
 PY     := $(VENV)/bin/python
 STAMP  := $(VENV)/.installed
 
-.PHONY: install demo test bench clean
+.PHONY: install demo test bench wheel-check clean
 
 install: $(STAMP)
 
@@ -22,6 +22,10 @@ test: install
 
 bench: install
 	$(PY) -m tests.benchmarks.run_all
+
+# the built wheel, installed in a fresh environment outside the checkout, runs every command
+wheel-check: install
+	.ci/wheel_check.sh
 
 clean:
 	rm -rf $(VENV) build .pytest_cache

@@ -6,15 +6,21 @@ machinery (the source is parsed, not imported), and a fresh interpreter started 
 from __future__ import annotations
 
 import ast
+import fnmatch
 import subprocess
 import sys
-import tomllib
 from pathlib import Path
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:
+    import tomli as tomllib
 
 import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 FOLDERS = {"spintrack": ROOT / "spintrack", "spintrack.filters": ROOT / "filters", "spintrack.models": ROOT / "models"}
+DATA = ROOT / "data"          # installed as spintrack.data: package data, no code
 
 # filters/ stages, lowest first: a module may import its own stage and the ones below, never one above
 STAGES = {"io": 1, "estimation": 2, "identify": 3, "scanner": 4, "explorer": 4, "navigation": 5, "report": 6, "cli": 7}
@@ -68,11 +74,31 @@ def _stage(module: str) -> int | None:
     return None
 
 
+def _data_files() -> list[Path]:
+    return [p for p in DATA.rglob("*") if p.is_file() and "__pycache__" not in p.parts and p.name != "__init__.py"]
+
+
 def test_pyproject_lists_every_package_folder():
     conf = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
-    assert conf["package-dir"] == {k: v.name for k, v in FOLDERS.items()}
+    assert conf["package-dir"] == {**{k: v.name for k, v in FOLDERS.items()}, "spintrack.data": DATA.name}
     folders = {name for name, path in MODULES.items() if path.name == "__init__.py"}
-    assert set(conf["packages"]) == folders
+    data = {".".join(["spintrack.data", *p.relative_to(DATA).parts]) for p in [DATA, *DATA.rglob("*")]
+            if p.is_dir() and p.name != "__pycache__"}
+    assert set(conf["packages"]) == folders | data
+
+
+def test_package_data_takes_every_data_file():
+    """Every file under data/ matches a package-data pattern of its folder's package (.ci/wheel_check.sh
+    checks the built wheel against `git ls-files data` as well)."""
+    patterns = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]
+    files = _data_files()
+    assert len(files) >= 30
+    missed = []
+    for path in files:
+        package = ".".join(["spintrack.data", *path.parent.relative_to(DATA).parts])
+        if not any(fnmatch.fnmatch(path.name, p) for p in patterns.get(package, [])):
+            missed.append(str(path.relative_to(ROOT)))
+    assert not missed, f"not in [tool.setuptools.package-data]: {missed}"
 
 
 def test_no_top_level_filters_or_models_and_models_never_imports_filters():
