@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import ast
 import fnmatch
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -85,6 +86,15 @@ def test_pyproject_lists_every_package_folder():
     data = {".".join(["spintrack.data", *p.relative_to(DATA).parts]) for p in [DATA, *DATA.rglob("*")]
             if p.is_dir() and p.name != "__pycache__"}
     assert set(conf["packages"]) == folders | data
+
+
+def test_readme_names_every_dependency():
+    """README's list of what `make` installs names each dependency of pyproject.toml."""
+    project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
+    names = [re.match(r"[A-Za-z0-9_.-]+", d).group(0) for d in
+             project["dependencies"] + project["optional-dependencies"]["test"]]
+    readme = (ROOT / "README.md").read_text()
+    assert [n for n in names if n not in readme] == []
 
 
 def test_package_data_takes_every_data_file():
