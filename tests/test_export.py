@@ -4,6 +4,7 @@ with an independent construction (the CCSDS 3-1-3 frame rotation built with
 scipy against the body frame R(s) H(xi1, xi2) of spintrack.models.frames); the
 covariance companion matches analytic propagation."""
 import json
+from datetime import datetime
 import math
 
 import numpy as np
@@ -108,6 +109,46 @@ def test_oem_and_opm_read_back_equal(tmp_path):
     names = ["x", "y", "z", "x_dot", "y_dot", "z_dot"]
     back = np.array([[getattr(c, f"c{names[max(i, j)]}_{names[min(i, j)]}") for j in range(6)] for i in range(6)])
     assert np.array_equal(back, P), f"OPM covariance differs by {np.max(np.abs(back - P)):.3e}"
+
+
+def _erfa_tdb_of_utc(iso: str) -> datetime:
+    """TDB of a UTC instant by ERFA alone (independent of skyfield and of spintrack's time scales): UTC -> TAI
+    (iauUtctai, the 1960s rubber-second table included) -> TT (iauTaitt) -> TDB (TT + iauDtdb at the geocentre)."""
+    import erfa
+
+    y, mo, rest = int(iso[:4]), int(iso[5:7]), iso[8:].rstrip("Z")
+    d, hms = int(rest[:2]), rest[3:]
+    h, mi, sec = int(hms[:2]), int(hms[3:5]), float(hms[6:])
+    u1, u2 = erfa.dtf2d("UTC", y, mo, d, h, mi, sec)
+    a1, a2 = erfa.utctai(u1, u2)
+    t1, t2 = erfa.taitt(a1, a2)
+    dtr = erfa.dtdb(t1, t2, 0.0, 0.0, 0.0, 0.0)
+    b1, b2 = t1, t2 + dtr / 86400.0
+    yy, mm, dd, ihmsf = erfa.d2dtf("TDB", 6, b1, b2)
+    h_, m_, s_, f_ = (int(v) for v in ihmsf)
+    return datetime(int(yy), int(mm), int(dd), h_, m_, s_, f_)
+
+
+@pytest.mark.parametrize("epoch", ["1968-09-25T00:00:00Z", "1968-07-20T12:34:56.5Z", "1975-01-01T00:00:00Z"])
+def test_oem_and_opm_epochs_are_tdb(tmp_path, epoch):
+    """The OEM and OPM say TIME_SYSTEM = TDB, so their epoch is the orbit epoch's TDB reading: against ERFA's
+    UTC -> TAI -> TT -> TDB chain within 50 us (skyfield's TDB - TT series vs ERFA's full one: ~10 us). In 1968
+    TDB - UTC is ~38.98 s (issue 18: the UTC digits were written)."""
+    orbit, _, _ = _orbit()
+    orbit["epoch"] = epoch
+    (tmp_path / "orbit.json").write_text(json.dumps(orbit))
+    assert main(["export", str(tmp_path / "orbit.json"), "--oem", str(tmp_path / "o.oem"),
+                 "--opm", str(tmp_path / "o.opm")]) == 0
+    want = _erfa_tdb_of_utc(epoch)
+    oem = ccsds_ndm.Oem.from_file(str(tmp_path / "o.oem"))
+    opm = ccsds_ndm.Opm.from_file(str(tmp_path / "o.opm"))
+    got = {"OEM": str(oem.segments[0].data.state_vector_epochs[0]) if hasattr(oem.segments[0].data, "state_vector_epochs")
+           else str(oem.segments[0].metadata.start_time), "OPM": str(opm.segment.data.state_vector.epoch)}
+    for kind, text in got.items():
+        when = datetime.fromisoformat(text.rstrip("Z")[:26])
+        assert abs((when - want).total_seconds()) < 50e-6, f"{kind} epoch {text}, ERFA's TDB {want.isoformat()}"
+    utc = datetime.fromisoformat(epoch.rstrip("Z"))
+    assert 38.0 < (want - utc).total_seconds() < 47.0          # TDB - UTC: 38.98 s in 1968, 46.18 s in 1975
 
 
 def test_export_cli_aem_and_errors(tmp_path, capsys):

@@ -217,6 +217,23 @@ def _orbit_comments(orbit):
             f"force model: {orbit.get('force_model')}"]
 
 
+def tdb_epoch(orbit) -> str:
+    """The orbit epoch (a UTC instant in the file, formats.md) as a TDB calendar reading in the CCSDS form: the
+    time system the OEM and OPM declare. In September 1968 TDB - UTC = 38.98 s (TAI - UTC 6.18 s of the
+    rubber-second UTC, TT - TAI 32.184 s, TDB - TT ~1 ms); writing the UTC digits would put the state 39 s
+    (~120 km along a geostationary track) off."""
+    from spintrack.models.timescales import time_from_utc
+
+    y, mo, d, h, mi, sec = time_from_utc(orbit["epoch"]).tdb_calendar()
+    whole = int(sec)
+    micro = int(round((float(sec) - whole) * 1e6))
+    if micro == 1_000_000:
+        whole, micro = whole + 1, 0
+    base = datetime(int(y), int(mo), int(d), int(h), int(mi), tzinfo=timezone.utc) + timedelta(seconds=whole,
+                                                                                               microseconds=micro)
+    return ccsds_time(base)
+
+
 def _orbit_frame(orbit):
     if orbit.get("time_scale", "TDB") != "TDB":
         raise ValueError(f"time scale {orbit.get('time_scale')!r}: only TDB orbits are exported")
@@ -227,9 +244,9 @@ def oem_document(orbit, object_name=ATS3_NAME, object_id=ATS3_ID):
     """A ``ccsds_ndm.Oem``: the state at the orbit epoch with its covariance."""
     import ccsds_ndm as ndm
 
-    when, x, P = orbit_state_covariance(orbit)
+    _, x, P = orbit_state_covariance(orbit)
     frame = _orbit_frame(orbit)
-    e = ccsds_time(when)
+    e = tdb_epoch(orbit)
     meta = ndm.OemMetadata(object_name=object_name, object_id=object_id, start_time=e, stop_time=e,
                            center_name="EARTH", ref_frame=frame, time_system="TDB", comment=_orbit_comments(orbit))
     data = ndm.OemData.from_numpy([e], x[None, :], covariance_matrix_epochs=[e], covariance_matrix_numpy=P[None],
@@ -242,7 +259,7 @@ def opm_document(orbit, object_name=ATS3_NAME, object_id=ATS3_ID):
     """A ``ccsds_ndm.Opm``: state vector and covariance at the orbit epoch."""
     import ccsds_ndm as ndm
 
-    when, x, P = orbit_state_covariance(orbit)
+    _, x, P = orbit_state_covariance(orbit)
     frame = _orbit_frame(orbit)
     names = ["x", "y", "z", "x_dot", "y_dot", "z_dot"]
     lower = {}
@@ -251,7 +268,7 @@ def opm_document(orbit, object_name=ATS3_NAME, object_id=ATS3_ID):
             lower[f"c{names[i]}_{names[j]}"] = float(P[i, j])
     meta = ndm.OpmMetadata(object_name=object_name, object_id=object_id, center_name="EARTH", ref_frame=frame,
                            time_system="TDB", comment=_orbit_comments(orbit))
-    data = ndm.OpmData(ndm.StateVector(ccsds_time(when), *[float(v) for v in x]))
+    data = ndm.OpmData(ndm.StateVector(tdb_epoch(orbit), *[float(v) for v in x]))
     data.covariance_matrix = ndm.OpmCovarianceMatrix(cov_ref_frame=frame, **lower)
     return ndm.Opm(ndm.OdmHeader(creation_date=_creation_date(), originator=ORIGINATOR), ndm.OpmSegment(meta, data))
 
