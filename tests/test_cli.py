@@ -202,3 +202,31 @@ def test_demo_runs_every_stage_and_checks_truth(tmp_path, capsys):
         # the batch estimate of the spin axis agrees with the truth within 5 sigma
         for key in ("xi1_deg", "xi2_deg"):
             assert abs(doc["parameters"][key] - truth[key]) < 5 * doc["sigma"][key], key
+
+
+@pytest.mark.parametrize("argv,victim", [
+    (["solve", "T.csv", "--config", "C.toml", "--out", "T.csv"], "T.csv"),
+    (["identify", "T.csv", "--config", "C.toml", "--out", "T.csv"], "T.csv"),
+    (["solve", "T.csv", "--config", "C.toml", "--out", "C.toml"], "C.toml"),
+    (["track", "T.csv", "--config", "C.toml", "--out", "./sub/../T.csv"], "T.csv"),
+    (["export", "S.json", "--aem", "S.json"], "S.json"),
+    (["simulate", "ats3-day269", "--seed", "1", "--sets", "1", "--out", "X.csv", "--truth", "X.csv"], None),
+    (["solve", "T.csv", "--config", "C.toml", "--out", "O.json", "--aem", "O.json"], None),
+])
+def test_an_output_never_overwrites_an_input_or_another_output(argv, victim, tmp_path, monkeypatch, capsys):
+    """Issue 16 item 3: an output path that resolves to an input (or to another output of the same call) is
+    refused with exit 2 before anything is read or written. Reference: the files' bytes before the call."""
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "sub").mkdir()
+    files = {"T.csv": "# format: spintrack-tape/1\n# epoch: 1968-09-25T02:55:26Z\nset,t,kind\n1,0.5,pulse\n",
+             "C.toml": (data_dir() / "sensors" / "ats3-scns.toml").read_text(), "S.json": "{}\n"}
+    for name, text in files.items():
+        (tmp_path / name).write_text(text)
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert "refusing to overwrite" in err, err
+    for name, text in files.items():
+        assert (tmp_path / name).read_text() == text, f"{name} changed"
+    assert not (tmp_path / "X.csv").exists() and not (tmp_path / "O.json").exists()
+    if victim:
+        assert victim in err

@@ -14,7 +14,7 @@ import sys
 
 from spintrack import __version__
 from spintrack.filters.cli import demo, export, identify, navigate, report, simulate, solve, track
-from spintrack.filters.cli.common import EXIT_FAILURE, EXIT_INPUT, UsageError
+from spintrack.filters.cli.common import EXIT_FAILURE, EXIT_INPUT, UsageError, check_paths
 
 COMMANDS = (simulate, demo, identify, solve, track, report, navigate, export)
 
@@ -47,6 +47,7 @@ def main(argv=None) -> int:
 
     args.dispatch = main          # a command that runs others (demo) calls back through the parser
     try:
+        check_paths(args)
         return int(args.func(args) or 0)
     except InputError as exc:
         print(f"spintrack: error: {exc}", file=sys.stderr)

@@ -37,7 +37,7 @@ def register(subparsers) -> None:
     p.add_argument("--step", type=float, default=1.0, help="sample spacing in seconds (default 1)")
     p.add_argument("--oem", help="output OEM (KVN) with covariance, from an orbit")
     p.add_argument("--opm", help="output OPM (KVN) with covariance, from an orbit")
-    p.set_defaults(func=cmd_export)
+    p.set_defaults(func=cmd_export, paths=(("input", "tape"), ("aem", "covariance", "oem", "opm")))
 
 
 def cmd_export(args) -> int:

@@ -19,7 +19,7 @@ def register(subparsers) -> None:
     p.add_argument("--config", required=True, help="configuration TOML (sensor, search, optional apriori), or a bundled one by name (ats3-scns, ...)")
     p.add_argument("--out", required=True, help="output CSV: source,slit per tape row")
     p.add_argument("--per-set", action="store_true", help="identify each data set on its own, as SCAT did")
-    p.set_defaults(func=cmd_identify)
+    p.set_defaults(func=cmd_identify, paths=(("tape", "config"), ("out",)))
 
 
 def format_ids(tape, ident) -> str:

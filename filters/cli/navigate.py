@@ -71,7 +71,7 @@ def register(subparsers) -> None:
     p.add_argument("--arc-extension", action="store_true", help="add the days one at a time (long gaps)")
     p.add_argument("--sigma-us", type=float, default=5.0, help="timing sigma of a Moon egress (default 5 us)")
     p.add_argument("--quiet", action="store_true", help="no summary on standard error")
-    p.set_defaults(func=cmd_navigate)
+    p.set_defaults(func=cmd_navigate, paths=(("tapes", "config", "truth"), ("out",)))
 
     p = subparsers.add_parser(
         "simulate-nav", help="simulate the 1968 Moon-navigation sightings on a propagated orbit",

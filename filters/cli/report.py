@@ -33,7 +33,7 @@ def register(subparsers) -> None:
     p.add_argument("--no-filter-rerun", action="store_true",
                    help="filter solutions: skip re-running the filter for the per-update NIS series")
     p.add_argument("--quiet", action="store_true", help="nothing on standard error but errors")
-    p.set_defaults(func=cmd_report)
+    p.set_defaults(func=cmd_report, paths=(("solution", "tape", "config", "labels", "truth"), ("plots",)))
 
 
 def cmd_report(args) -> int:

@@ -115,7 +115,7 @@ def register(subparsers) -> None:
     p.add_argument("--noise-rate", type=float, help="noise pulses per second (overrides the scenario)")
     p.add_argument("--scat", help="also write the tape in the legacy SCAT format")
     p.add_argument("--quiet", action="store_true", help="nothing on standard error but errors")
-    p.set_defaults(func=cmd_simulate)
+    p.set_defaults(func=cmd_simulate, paths=(("scenario",), ("out", "truth", "scat")))
 
     p = subparsers.add_parser("scenarios", help="list the bundled scenarios")
     p.set_defaults(func=cmd_scenarios)

@@ -48,7 +48,7 @@ def register(subparsers) -> None:
     p.add_argument("--aem", help="also write a CCSDS AEM (KVN, SPIN) sampled over the tape's span")
     p.add_argument("--aem-step", type=float, default=1.0, help="AEM sample step in seconds (default 1)")
     p.add_argument("--quiet", action="store_true", help="no summary on standard error")
-    p.set_defaults(func=cmd_solve)
+    p.set_defaults(func=cmd_solve, paths=(("tape", "config", "labels", "truth"), ("out", "aem")))
 
 
 def cmd_solve(args) -> int:

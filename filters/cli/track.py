@@ -48,7 +48,7 @@ def register(subparsers) -> None:
                    help="initial covariance = batch covariance of the first data set times this (default 100)")
     p.add_argument("--aem", help="also write a CCSDS AEM (KVN, SPIN) of the final estimate over the pass")
     p.add_argument("--aem-step", type=float, default=1.0, help="AEM sample step in seconds (default 1)")
-    p.set_defaults(func=cmd_track)
+    p.set_defaults(func=cmd_track, paths=(("tape", "config", "truth"), ("out", "aem")))
 
 
 class StandardInput:
