@@ -107,16 +107,21 @@ def test_a_stream_in_any_chunks_gives_the_whole_tape_bit_for_bit(runs):
         assert not bad, f"{kind}, in chunks: differs in {bad}"
 
 
+def _batch_of(res, tape, cfg, truth):
+    """The batch solution of the pulses the filter associated, with the filter's labels."""
+    sources = [None] * len(tape)
+    slits = np.zeros(len(tape), dtype=np.int64)
+    for u in res.updates:
+        sources[u.row], slits[u.row] = u.source, u.slit
+    obs = observations.observations_from_labels(tape, sources, slits, cfg, skip=())
+    return batch.solve(obs, truth, FREE, sigma_us=cfg.sensor.transit_sigma_us, reject_k=None)
+
+
 def test_agrees_with_batch_on_same_pulses(runs):
     sim, tape, cfg, out = runs
     truth = {k: v for k, v in sim.truth["parameters"].items() if k not in ("ra_deg", "dec_deg")}
     for kind, res in out.items():
-        sources = [None] * len(tape)
-        slits = np.zeros(len(tape), dtype=np.int64)
-        for u in res.updates:
-            sources[u.row], slits[u.row] = u.source, u.slit
-        obs = observations.observations_from_labels(tape, sources, slits, cfg, skip=())
-        sol = batch.solve(obs, truth, FREE, sigma_us=cfg.sensor.transit_sigma_us, reject_k=None)
+        sol = _batch_of(res, tape, cfg, truth)
         for k in FREE:
             s = sol.sigma_apriori[k]
             d = _d(k, res.parameters[k], sol.parameters[k]) / s
@@ -305,12 +310,7 @@ def test_fixed_point_fallback_agrees_with_the_rounds_and_the_batch(runs, monkeyp
     differ = len({u.row for u in ref.updates} ^ {u.row for u in res.updates})
     assert differ <= 0.005 * len(tape), f"{differ} associations differ from the rounds'"
     truth = {k: v for k, v in sim.truth["parameters"].items() if k not in ("ra_deg", "dec_deg")}
-    sources = [None] * len(tape)
-    slits = np.zeros(len(tape), dtype=np.int64)
-    for u in res.updates:
-        sources[u.row], slits[u.row] = u.source, u.slit
-    obs = observations.observations_from_labels(tape, sources, slits, cfg, skip=())
-    sol = batch.solve(obs, truth, FREE, sigma_us=cfg.sensor.transit_sigma_us, reject_k=None)
+    sol = _batch_of(res, tape, cfg, truth)
     worst = max(abs(_d(k, res.parameters[k], sol.parameters[k])) / sol.sigma_apriori[k] for k in FREE)
     assert worst < 0.2, f"fixed point vs batch: {worst:.4f} sigma"
 

@@ -120,11 +120,9 @@ class ScanTracker:
         self._rows, self._set = [], None
         if not rows:
             return
-        t, kind, width, row = (np.array(c) for c in zip(*rows))
-        self.t, self.kind, self.width, self.row = t.astype(float), kind, width.astype(float), row.astype(np.int64)
-        self.is_pulse = kind == "pulse"
-        self.set_id = int(set_id)
+        self._load(rows, set_id)
         tr = self.tr
+        t = self.t
         pos, n = 0, t.size
         while pos < n:
             if tr.filter is None:
@@ -135,6 +133,13 @@ class ScanTracker:
                     return
             cut = self.track(pos, n)
             pos = n if cut is None else cut + 1
+
+    def _load(self, rows: list, set_id: int) -> None:
+        """The set's buffered rows as the arrays :meth:`track` and :meth:`acquire` read."""
+        t, kind, width, row = (np.array(c) for c in zip(*rows))
+        self.t, self.kind, self.width, self.row = t.astype(float), kind, width.astype(float), row.astype(np.int64)
+        self.is_pulse = kind == "pulse"
+        self.set_id = int(set_id)
 
     def _new_segment(self) -> None:
         self._dirs, self._nodes = {}, {}
@@ -179,12 +184,9 @@ class ScanTracker:
         f = self.tr.filter
         if f is None or not self._rows:
             return []
-        t, kind, width, row = (np.array(c) for c in zip(*self._rows))
-        self.t, self.kind, self.width, self.row = t.astype(float), kind, width.astype(float), row.astype(np.int64)
-        self.is_pulse = kind == "pulse"
-        self.set_id = int(self._set)
+        self._load(self._rows, self._set)
         guess = self.reach_guess
-        got = self.track(0, t.size, commit=False)
+        got = self.track(0, self.t.size, commit=False)
         self.reach_guess = guess
         if got is None:
             return []
