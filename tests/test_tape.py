@@ -237,7 +237,7 @@ def test_bad_tape_names_file_line_and_reason(name, line, reason):
         (HEADER + "# just a comment\nset,t,kind\n", 3, "is not '# key: value'"),
         (HEADER + "set,t,kind,t\n", 3, "column 't' named twice"),
         (HEADER + "# spacecraft: ATS-3\n", 3, "end of file before the column line"),
-        (HEADER + "set,t,kind\n1,0.1,sun\n".replace("0.1", "0.1\xff"), 4, "not valid UTF-8"),
+        (HEADER + "set,t,kind\n1,0.1,sun\n".replace("0.1", "0.1\xff"), 4, "cannot read: not UTF-8 text (byte 0xFF at column 6)"),
     ],
 )
 def test_more_bad_inputs(scratch, text, line, reason):

@@ -34,7 +34,8 @@ import sys
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 
-from spintrack.models.errors import InputError
+from spintrack.filters.io.ranges import CONFIG_RANGES
+from spintrack.models.errors import InputError, read_input_text
 
 if sys.version_info >= (3, 11):
     import tomllib
@@ -165,12 +166,19 @@ def _line_of(text: str, section: str | None, key: str) -> int | None:
     return None
 
 
-def _check_number(path, text, section, key, value):
-    if isinstance(value, bool) or not isinstance(value, (int, float)):
-        raise InputError(path, _line_of(text, section, key), f"[{section}] {key} must be a number, got {value!r}")
+def _check_number(path, text, section, key, value, rng=None):
+    """``value`` as a float (an int when ``rng.integer``): a TOML number, finite, inside ``rng``
+    (:mod:`spintrack.filters.io.ranges`); else an InputError naming the file, line, key and range.
+    The range is compared before any conversion, so a 400-digit integer is refused, not overflowed."""
+    integer = rng is not None and rng.integer
+    if isinstance(value, bool) or not isinstance(value, int if integer else (int, float)):
+        kind = "an integer" if integer else "a number"
+        raise InputError(path, _line_of(text, section, key), f"[{section}] {key} must be {kind}, got {value!r}")
     if value != value or value in (float("inf"), float("-inf")):
         raise InputError(path, _line_of(text, section, key), f"[{section}] {key} must be finite")
-    return float(value)
+    if rng is not None and not rng.contains(value):
+        raise InputError(path, _line_of(text, section, key), rng.refusal(section, key, value))
+    return value if integer else float(value)
 
 
 def parse_config(text: str, path="<string>") -> Config:
@@ -221,7 +229,7 @@ def parse_config(text: str, path="<string>") -> Config:
                                      f"[solve] free: unknown parameter(s) {', '.join(unknown)}; known: {', '.join(estimable)}")
                 values[name] = tuple(item)
             else:
-                values[name] = _check_number(path, text, key, name, item)
+                values[name] = _check_number(path, text, key, name, item, CONFIG_RANGES[key, name])
         if key == "apriori" and len(values) != 2:
             raise InputError(path, _line_of(text, key, None),
                              "[apriori] needs both spin_axis_ra_deg and spin_axis_dec_deg")
@@ -231,6 +239,10 @@ def parse_config(text: str, path="<string>") -> Config:
     if not 0 < s.period_min_s < s.period_max_s:
         raise InputError(path, _line_of(text, "search", "period_min_s"),
                          "[search] needs 0 < period_min_s < period_max_s")
+    if s.period_max_s > 2.0 * s.period_min_s:
+        raise InputError(path, _line_of(text, "search", "period_max_s"),
+                         f"[search] period_max_s ({s.period_max_s:g} s) exceeds twice period_min_s "
+                         f"({s.period_min_s:g} s): the window would hold twice the period as well")
     return config
 
 
@@ -244,7 +256,7 @@ def list_configs() -> list[str]:
 def config_path(name_or_path) -> Path:
     """A configuration file by path, or a bundled one by name.
 
-    A bare name (no folder) that is not an existing file is looked up in the bundled
+    A bare name (no folder) that does not exist (as a file or a directory) is looked up in the bundled
     ``data/sensors/``: ``ats3-scns`` or ``ats3-scns.toml`` is ``data/sensors/ats3-scns.toml``.
 
     >>> config_path("ats3-scns").parent.name
@@ -253,7 +265,7 @@ def config_path(name_or_path) -> Path:
     from spintrack.models.paths import data_dir
 
     path = Path(name_or_path)
-    if path.is_file() or len(path.parts) != 1:
+    if path.exists() or len(path.parts) != 1:
         return path
     name = path.name[: -len(".toml")] if path.suffix == ".toml" else path.name
     candidate = data_dir() / "sensors" / f"{name}.toml"
@@ -265,10 +277,4 @@ def config_path(name_or_path) -> Path:
 def load_config(path) -> Config:
     """Read a configuration file (formats.md section 3), or a bundled one by name (:func:`config_path`)."""
     path = config_path(path)
-    try:
-        text = path.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise InputError(path, None, "no such file") from None
-    except UnicodeDecodeError as exc:
-        raise InputError(path, None, f"not UTF-8 text: {exc}") from None
-    return parse_config(text, path)
+    return parse_config(read_input_text(path), path)

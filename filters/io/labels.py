@@ -6,12 +6,9 @@ def read_labels(path, n_rows: int):
     """``(sources, slits)`` from a labels CSV (columns ``source``, ``slit``)."""
     import numpy as np
 
-    from spintrack.models.errors import InputError
+    from spintrack.models.errors import InputError, read_input_text
 
-    try:
-        text = open(path, encoding="utf-8").read()
-    except FileNotFoundError:
-        raise InputError(path, None, "no such file") from None
+    text = read_input_text(path)
     header = None
     sources, slits = [], []
     for lineno, line in enumerate(text.splitlines(), start=1):

@@ -19,7 +19,8 @@ from dataclasses import fields
 from pathlib import Path
 
 from spintrack.filters.io.config import _check_number, _line_of
-from spintrack.models.errors import InputError
+from spintrack.filters.io.ranges import EXPLORER_SCENARIO_RANGES, SCENARIO_RANGES
+from spintrack.models.errors import InputError, read_input_text
 from spintrack.models.paths import data_dir
 
 if sys.version_info >= (3, 11):
@@ -61,14 +62,10 @@ def scenario_path(name_or_path) -> Path:
                      f"unknown scenario; bundled scenarios: {', '.join(list_scenarios())}")
 
 
-def _typed(path, text, section, key, value, kind):
+def _typed(path, text, section, key, value, kind, ranges):
     line = _line_of(text, section, key)
-    if kind is float:
-        return _check_number(path, text, section, key, value)
-    if kind is int:
-        if isinstance(value, bool) or not isinstance(value, int) or value <= 0:
-            raise InputError(path, line, f"[{section}] {key} must be a positive integer")
-        return value
+    if kind in (float, int):   # every number has its valid range (spintrack.filters.io.ranges)
+        return _check_number(path, text, section, key, value, ranges[section, key])
     if kind is bool:
         if not isinstance(value, bool):
             raise InputError(path, line, f"[{section}] {key} must be true or false")
@@ -84,7 +81,7 @@ def _typed(path, text, section, key, value, kind):
     raise AssertionError(kind)
 
 
-def _section(path, text, raw, section, spec, required=()):
+def _section(path, text, raw, section, spec, required=(), ranges=SCENARIO_RANGES):
     table = raw.get(section, {})
     if not isinstance(table, dict):
         raise InputError(path, _line_of(text, None, section), f"{section!r} must be a [section]")
@@ -92,7 +89,7 @@ def _section(path, text, raw, section, spec, required=()):
     for key, value in table.items():
         if key not in spec:
             raise InputError(path, _line_of(text, section, key), f"unknown key {key!r} in [{section}]")
-        out[key] = _typed(path, text, section, key, value, spec[key])
+        out[key] = _typed(path, text, section, key, value, spec[key], ranges)
     for key in required:
         if key not in out:
             raise InputError(path, _line_of(text, section, None), f"[{section}] needs {key!r}")
@@ -108,7 +105,7 @@ def load_scenario(name_or_path):
     from spintrack.filters.io.tape import parse_epoch
 
     path = scenario_path(name_or_path)
-    text = path.read_text(encoding="utf-8")
+    text = read_input_text(path)
     try:
         raw = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
@@ -154,9 +151,11 @@ def load_scenario(name_or_path):
             raise InputError(path, line, f"[[timing_bias]] entry {i + 1}: source must be a string like 'HIP 32349'")
         if isinstance(item["slit"], bool) or item["slit"] not in (1, 2, 3):
             raise InputError(path, line, f"[[timing_bias]] entry {i + 1}: slit must be 1, 2 or 3")
-        shift = item["shift_us"]
+        shift, rng = item["shift_us"], SCENARIO_RANGES["timing_bias", "shift_us"]
         if isinstance(shift, bool) or not isinstance(shift, (int, float)) or shift != shift or abs(shift) == float("inf"):
             raise InputError(path, line, f"[[timing_bias]] entry {i + 1}: shift_us must be a finite number")
+        if not rng.contains(shift):
+            raise InputError(path, line, f"entry {i + 1}: " + rng.refusal("timing_bias", "shift_us", shift))
         biases.append((item["source"], int(item["slit"]), float(shift)))
     planets = sc.pop("planets", None)
     if planets is not None:
@@ -204,40 +203,26 @@ def _load_explorer(path, text, raw):
     for key in raw:
         if key not in known:
             raise InputError(path, _line_of(text, key, None) or _line_of(text, None, key), f"unknown section {key!r}")
-    sc = _section(path, text, raw, "scenario", EXPLORER_SCENARIO_KEYS, required=("name", "description", "epoch"))
+    sc = _section(path, text, raw, "scenario", EXPLORER_SCENARIO_KEYS, required=("name", "description", "epoch"),
+                  ranges=EXPLORER_SCENARIO_RANGES)
     sc.pop("kind")
     try:
         parse_epoch(sc["epoch"])
     except ValueError as exc:
         raise InputError(path, _line_of(text, "scenario", "epoch"), f"bad epoch: {exc}") from None
     att = _section(path, text, raw, "attitude", {k: float for k in EXPLORER_ATTITUDE_KEYS},
-                   required=("ra_deg", "dec_deg"))
-    sensor = _section(path, text, raw, "sensor", {k: float for k in EXPLORER_SENSOR_KEYS})
-    calibration = _section(path, text, raw, "calibration", {k: float for k in EXPLORER_CALIBRATION_KEYS})
-    noise = _section(path, text, raw, "noise", {k: float for k in EXPLORER_NOISE_KEYS})
-    orbit_keys = _section(path, text, raw, "orbit", EXPLORER_ORBIT_KEYS)
-
-    def refuse(section, key, reason):
-        raise InputError(path, _line_of(text, section, key), f"[{section}] {key} {reason}")
-
-    if not -90.0 <= att["dec_deg"] <= 90.0:
-        refuse("attitude", "dec_deg", "must be within [-90, 90]")
-    if att.get("spin_rpm", 10.0) <= 0.0:
-        refuse("attitude", "spin_rpm", "must be positive")
-    for key in ("sun_fan_length_deg", "sun_fan_width_deg", "earth_field_radius_deg"):
-        if key in sensor and sensor[key] <= 0.0:
-            refuse("sensor", key, "must be positive")
-    if calibration.get("sun_gain", 1.0) <= 0.0:
-        refuse("calibration", "sun_gain", "must be positive")
-    if calibration.get("sun_cal_exponent", 1.0) <= 0.0:
-        refuse("calibration", "sun_cal_exponent", "must be positive")
-    for key, value in noise.items():
-        if value < 0.0:
-            refuse("noise", key, "must be >= 0")
-    if noise.get("dropout_probability", 0.0) >= 1.0:
-        refuse("noise", "dropout_probability", "must be < 1")
+                   required=("ra_deg", "dec_deg"), ranges=EXPLORER_SCENARIO_RANGES)
+    sensor = _section(path, text, raw, "sensor", {k: float for k in EXPLORER_SENSOR_KEYS}, ranges=EXPLORER_SCENARIO_RANGES)
+    calibration = _section(path, text, raw, "calibration", {k: float for k in EXPLORER_CALIBRATION_KEYS},
+                           ranges=EXPLORER_SCENARIO_RANGES)
+    noise = _section(path, text, raw, "noise", {k: float for k in EXPLORER_NOISE_KEYS}, ranges=EXPLORER_SCENARIO_RANGES)
+    orbit_keys = _section(path, text, raw, "orbit", EXPLORER_ORBIT_KEYS, ranges=EXPLORER_SCENARIO_RANGES)
     config_name = sc.get("config", "sensors/explorer11.toml")
-    config_path = data_dir() / config_name
+    config_path = (data_dir() / config_name).resolve()
+    if Path(config_name).is_absolute() or not config_path.is_relative_to(data_dir().resolve()):
+        # a path taken from a file is followed only inside the bundled data (issue 16, item 8)
+        raise InputError(path, _line_of(text, "scenario", "config"),
+                         f"[scenario] config {config_name!r} is not a file of the bundled data (relative to data/)")
     if orbit_keys.keys() != EXPLORER_ORBIT_KEYS.keys():
         config = load_config(config_path) if config_path.exists() else None
         base = config.orbit if config is not None and config.orbit is not None else None

@@ -27,13 +27,12 @@ import re
 import sys
 from dataclasses import dataclass
 from datetime import datetime, timezone
-from pathlib import Path
 from typing import Iterable
 
 import numpy as np
 
 from spintrack.models.atomic import write_text
-from spintrack.models.errors import InputError
+from spintrack.models.errors import InputError, read_input_bytes
 
 TAPE_FORMAT = "spintrack-tape/1"
 KINDS = ("pulse", "sun", "earth_in", "earth_out")
@@ -64,10 +63,7 @@ def _read_bytes(path) -> tuple[bytes, str]:
     if str(path) == "-":
         return sys.stdin.buffer.read(), "<stdin>"
     name = str(path)
-    try:
-        return Path(path).read_bytes(), name
-    except OSError as exc:
-        raise InputError(name, None, f"cannot read: {exc.strerror or exc}") from None
+    return read_input_bytes(name), name
 
 
 # ---------------------------------------------------------------------------
@@ -223,6 +219,43 @@ def _same_floats(a: np.ndarray, b: np.ndarray) -> bool:
     if not np.array_equal(nan_a, nan_b):
         return False
     return bool(np.array_equal(a[~nan_a].view(np.int64), b[~nan_b].view(np.int64)))
+
+
+# ---------------------------------------------------------------------------
+# Rows isolated in time (issue 16, item 2)
+# ---------------------------------------------------------------------------
+
+ISOLATION_GAP_S = 60.0     # a gap in time longer than this splits a data set's rows into runs
+ISOLATED_MAX_ROWS = 5      # a run of fewer rows than this, away from the set's body, is an outlier
+
+
+def isolated_rows(set_id, t, gap_s: float = ISOLATION_GAP_S, max_rows: int = ISOLATED_MAX_ROWS) -> np.ndarray:
+    """The rows that lie isolated in time, far from the rest of their data set (a boolean mask).
+
+    Each data set's rows, in time order, are split into runs wherever two consecutive rows are more
+    than ``gap_s`` apart. The run with the most rows (the first of equals) is the set's body; any other
+    run of fewer than ``max_rows`` rows is isolated: a corrupt or stray time (one pulse at t = 1e7 s
+    after a pass of 30 s), not data of the set. Longer runs are kept as they are. Identification,
+    the batch solve and the tracker leave the isolated rows out and count them.
+
+    >>> isolated_rows([1, 1, 1, 2, 2, 2], [0.0, 0.5, 1e7, 30.0, 30.2, 30.4]).tolist()
+    [False, False, True, False, False, False]
+    """
+    set_id = np.asarray(set_id, dtype=np.int64).reshape(-1)
+    t = np.asarray(t, dtype=np.float64).reshape(-1)
+    out = np.zeros(t.size, dtype=bool)
+    if t.size == 0:
+        return out
+    order = np.lexsort((t, set_id))                       # by set, then time (stable)
+    s, ts = set_id[order], t[order]
+    starts = np.concatenate([[0], np.flatnonzero((s[1:] != s[:-1]) | (np.diff(ts) > gap_s)) + 1])
+    sizes = np.diff(np.append(starts, t.size))
+    run_set = s[starts]
+    ranked = np.lexsort((starts, -sizes, run_set))        # per set: the most rows first, then the earliest
+    body = np.zeros(starts.size, dtype=bool)
+    body[ranked[np.concatenate([[True], run_set[ranked][1:] != run_set[ranked][:-1]])]] = True
+    out[order] = np.repeat(~body & (sizes < max_rows), sizes)
+    return out
 
 
 # ---------------------------------------------------------------------------

@@ -130,6 +130,7 @@ class _Rows:
         self.order = sorted(idx.items(), key=lambda kv: kv[1])
         self.last_t = -math.inf
         self.last_line: int | None = None
+        self.check_order = True              # False: the caller orders the rows (LiveRows)
 
     def parse(self, line: str, lineno: int) -> TapeRow | None:
         if not line.strip():
@@ -156,7 +157,7 @@ class _Rows:
             else:
                 values[col] = self._float(text, col, lineno, optional=(col != "t"))
         t = values["t"]
-        if t < self.last_t:
+        if self.check_order and t < self.last_t:
             raise InputError(
                 self.name, lineno,
                 f"t goes backwards: {t!r} after {self.last_t!r} (line {self.last_line})",
@@ -200,14 +201,16 @@ def _stream_lines(stream, name: str) -> Iterator[tuple[int, str]]:
     """(line number, line) from a text or binary stream, one ``readline`` at a time.
 
     Lines lose their ``\\n`` and one ``\\r`` before it; a byte-order mark at
-    the start of line 1 is dropped; bytes are decoded as strict UTF-8.
+    the start of line 1 is dropped; bytes are decoded as strict UTF-8. A line of a binary
+    stream that is not UTF-8 comes as an :class:`InputError` in place of its text (raised by
+    the reader at that line; the lines after it can still be read).
     """
     lineno = 0
     while True:
         try:
             raw = stream.readline()
         except UnicodeDecodeError as exc:
-            raise InputError(name, lineno + 1, f"not valid UTF-8 ({exc.reason})") from None
+            raise InputError(name, lineno + 1, f"cannot read: not UTF-8 text ({exc.reason})") from None
         if not raw:
             return
         lineno += 1
@@ -217,7 +220,9 @@ def _stream_lines(stream, name: str) -> Iterator[tuple[int, str]]:
             try:
                 line = raw.decode("utf-8")
             except UnicodeDecodeError as exc:
-                raise InputError(name, lineno, f"not valid UTF-8 ({exc.reason})") from None
+                yield lineno, InputError(name, lineno, f"cannot read: not UTF-8 text (byte 0x{raw[exc.start]:02X} at "
+                                                       f"column {exc.start + 1})")
+                continue
         else:
             line = raw[:-1] if raw.endswith("\n") else raw
         if lineno == 1 and line.startswith("\ufeff"):
@@ -252,6 +257,8 @@ class TapeStream:
         last = 0
         for lineno, line in self._lines:
             last = lineno
+            if isinstance(line, InputError):
+                raise line
             if header.feed(line, lineno):
                 break
         else:
@@ -265,6 +272,8 @@ class TapeStream:
     def __iter__(self) -> Iterator[TapeRow]:
         rows = self._rows
         for lineno, line in self._lines:
+            if isinstance(line, InputError):
+                raise line
             row = rows.parse(line, lineno)
             if row is not None:
                 yield row
@@ -282,6 +291,98 @@ def iter_tape(stream, name: str = "<stdin>") -> TapeStream:
     lines at a lone ``\\r``; pass ``sys.stdin.buffer`` for byte-exact lines.
     """
     return TapeStream(stream, name)
+
+
+# ---------------------------------------------------------------------------
+# A live feed: bad lines and isolated time jumps skipped and counted
+# ---------------------------------------------------------------------------
+
+JUMP_S = 0.5               # a row this much later than the last one of its data set starts a jump
+JUMP_CONFIRM_ROWS = 5      # rows in time order from the jump on that confirm it (a new clock)
+
+
+def _reason(exc: InputError) -> str:
+    """The class of a rejected line, for the counts."""
+    if exc.reason.startswith("cannot read: not UTF-8 text"):
+        return "not valid UTF-8"
+    if exc.reason.startswith("t goes backwards"):
+        return "t goes backwards"
+    return "unparsable line"
+
+
+class LiveRows:
+    """The rows of a live tape stream (:class:`TapeStream`, e.g. ``track -``) that survive what a feed throws at
+    it; iterate for the rows (:class:`TapeRow`) in order. Nothing is fatal after the header:
+
+    - a line that does not parse (not UTF-8, a bad field, a wrong field count) is skipped;
+    - a row earlier than the last row taken is skipped ("t goes backwards");
+    - a row more than :data:`JUMP_S` later than the last row taken *of the same data set* is held: when
+      :data:`JUMP_CONFIRM_ROWS` rows in time order from it have come, the jump is a new clock (a gap in the data,
+      a clock reset) and the held rows are given on; when a row comes back to the time before the jump first,
+      the held rows were an isolated time jump (a corrupt time) and are skipped. A row of a new data set starts
+      a new clock at once. At the end of the input, rows still held are given on (the tracker's own rule for
+      rows isolated in time, :func:`~spintrack.filters.io.tape.isolated_rows`, decides on them as on a file's).
+
+    On a valid tape (``t`` never decreases) nothing is skipped and the rows are those of :func:`read_tape`.
+    Each skipped line calls ``warn(line, message)`` and is counted in :attr:`dropped` (reason -> rows):
+    ``"not valid UTF-8"``, ``"unparsable line"``, ``"t goes backwards"``, ``"isolated time jump"``.
+    """
+
+    def __init__(self, ts: TapeStream, warn=None):
+        self.ts = ts
+        self.warn = warn
+        self.dropped: dict[str, int] = {}
+        self.n_rows = 0                      # rows given on
+        ts._rows.check_order = False
+        self._last: TapeRow | None = None    # the last row given on
+        self._held: list[TapeRow] = []
+
+    def _drop(self, reason: str, line: int, message: str) -> None:
+        self.dropped[reason] = self.dropped.get(reason, 0) + 1
+        if self.warn is not None:
+            self.warn(line, message)
+
+    def __iter__(self) -> Iterator[TapeRow]:
+        while True:
+            try:
+                for row in self.ts:
+                    yield from self._take(row)
+                break
+            except InputError as exc:
+                self._drop(_reason(exc), exc.line, str(exc))
+        held, self._held = self._held, []
+        yield from self._give(held)
+
+    def _give(self, rows: list) -> Iterator[TapeRow]:
+        for row in rows:
+            self._last = row
+            self.n_rows += 1
+            yield row
+
+    def _take(self, row: TapeRow) -> Iterator[TapeRow]:
+        held, last = self._held, self._last
+        name = self.ts.name
+        if held:
+            if row.t >= held[-1].t:                              # the new clock goes on
+                held.append(row)
+                if len(held) >= JUMP_CONFIRM_ROWS:
+                    self._held = []
+                    yield from self._give(held)
+                return
+            if row.t < held[0].t and row.t >= last.t:            # back on the old clock: the jump was isolated
+                for h in held:
+                    self._drop("isolated time jump", h.line,
+                               f"{name}:{h.line}: t = {h.t!r} is {h.t - last.t:.6g} s after line {last.line} and "
+                               f"the times after it continue from before (line {row.line}): an isolated time jump")
+                self._held = held = []
+        if last is not None and row.t < last.t or held:
+            self._drop("t goes backwards", row.line, f"{name}:{row.line}: t goes backwards: {row.t!r} after "
+                                                     f"{(held[-1] if held else last).t!r}")
+            return
+        if last is not None and row.set_id == last.set_id and row.t - last.t > JUMP_S:
+            self._held = [row]
+            return
+        yield from self._give([row])
 
 
 # ---------------------------------------------------------------------------
