@@ -138,7 +138,7 @@ def _rubber_utc_from_tai(tai_day, tai_seconds):
 
 
 _ISO = re.compile(
-    r"^\s*(\d{4})-(\d{2})-(\d{2})[T ](\d{2}):(\d{2}):(\d{2}(?:\.\d*)?)\s*(Z|z|UTC|\+00:?00)?\s*$"
+    r"^\s*(\d{4})-(\d{2})-(\d{2})[T ](\d{2}):(\d{2}):(\d{2}(?:\.\d*)?)\s*(Z|z|UTC|([+-])(\d{2}):?(\d{2}))?\s*$"
 )
 
 
@@ -146,7 +146,10 @@ def _utc_parts(epoch):
     """(year, month, day, hour, minute, second float) in UTC.
 
     Accepts a ``datetime`` (naive means UTC) or an ISO-8601 string; the regex
-    path keeps a leap second (``23:59:60``) that ``datetime`` cannot hold.
+    path keeps a leap second (``23:59:60``) that ``datetime`` cannot hold, and
+    takes a ``+HH:MM`` / ``-HHMM`` offset itself (subtracted from the minutes,
+    the seconds kept), so that every Python reads the same strings (3.10's
+    ``datetime.fromisoformat`` refuses a fraction of other than 3 or 6 digits).
     """
     if isinstance(epoch, datetime):
         if epoch.tzinfo is not None:
@@ -159,9 +162,15 @@ def _utc_parts(epoch):
     if m:
         y, mo, d, h, mi = (int(m.group(i)) for i in range(1, 6))
         s = float(m.group(6))
-        datetime(y, mo, d, h, mi)  # validates the calendar fields
+        minute = datetime(y, mo, d, h, mi)  # validates the calendar fields
         if not 0.0 <= s < 61.0:
             raise ValueError(f"second out of range in {epoch!r}")
+        if m.group(8):
+            oh, om = int(m.group(9)), int(m.group(10))
+            if oh > 23 or om > 59:
+                raise ValueError(f"UTC offset out of range in {epoch!r}")
+            minute -= (1 if m.group(8) == "+" else -1) * timedelta(hours=oh, minutes=om)
+            y, mo, d, h, mi = minute.year, minute.month, minute.day, minute.hour, minute.minute
         return y, mo, d, h, mi, s
     try:
         dt = datetime.fromisoformat(epoch.strip().replace("Z", "+00:00"))

@@ -36,9 +36,9 @@ def test_aem_reads_back_same_axis_and_angles(tmp_path, xi):
     doc = _solution(*xi)
     t = export.sample_times(0.0, 600.0, 0.37)
     path = tmp_path / "pass.aem"
-    export.write_aem(path, doc, t)
+    export.write_aem(path, doc, t, time_system="UTC")
     epochs, states = export.read_aem(path)
-    assert len(epochs) == t.size and epochs[0] == "1968-09-25T02:55:26.000000"
+    assert len(epochs) == t.size and epochs[0].startswith("1968-09-25T02:55:26.000000")
     ra, dec = (float(v) for v in axis_to_ra_dec(spin_axis(*xi)))
     d_ra = float(np.max(np.abs((states[:, 0] - ra + 180) % 360 - 180)))
     d_dec = float(np.max(np.abs(states[:, 1] - dec)))
@@ -92,11 +92,13 @@ def _orbit(seed=11):
 def test_oem_and_opm_read_back_equal(tmp_path):
     orbit, x, P = _orbit()
     (tmp_path / "orbit.json").write_text(json.dumps(orbit))
-    rc = main(["export", str(tmp_path / "orbit.json"), "--oem", str(tmp_path / "o.oem"), "--opm", str(tmp_path / "o.opm")])
+    rc = main(["export", str(tmp_path / "orbit.json"), "--oem", str(tmp_path / "o.oem"), "--opm", str(tmp_path / "o.opm"),
+               "--duration", "1200"])
     assert rc == 0
     oem = ccsds_ndm.Oem.from_file(str(tmp_path / "o.oem"))
     seg = oem.segments[0]
-    assert seg.metadata.ref_frame == "GCRF" and seg.metadata.time_system == "TDB" and seg.metadata.center_name == "EARTH"
+    assert seg.metadata.ref_frame == "GCRF" and seg.metadata.time_system == "TAI" and seg.metadata.center_name == "EARTH"
+    assert len(seg.data.state_vector) == 5        # 0 to 1200 s every 300 s; the first is the file's state
     sv = np.asarray(seg.data.state_vector_numpy)[0]
     cov = np.asarray(seg.data.covariance_matrix_numpy)[0]
     assert np.array_equal(sv[:6], x), f"OEM state differs by {np.max(np.abs(sv[:6] - x)):.3e}"
@@ -129,6 +131,13 @@ def _erfa_tdb_of_utc(iso: str) -> datetime:
     return datetime(int(yy), int(mm), int(dd), h_, m_, s_, f_)
 
 
+def _naive_iso(text: str) -> datetime:
+    """``YYYY-MM-DDTHH:MM:SS[.f...][Z]`` as a naive datetime, the fraction cut to microseconds (Python 3.10's
+    ``datetime.fromisoformat`` takes only 3 or 6 fraction digits, so strptime's ``%f``, 1 to 6 digits)."""
+    text = text.rstrip("Z")[:26]
+    return datetime.strptime(text, "%Y-%m-%dT%H:%M:%S.%f" if "." in text else "%Y-%m-%dT%H:%M:%S")
+
+
 @pytest.mark.parametrize("epoch", ["1968-09-25T00:00:00Z", "1968-07-20T12:34:56.5Z", "1975-01-01T00:00:00Z"])
 def test_oem_and_opm_epochs_are_tdb(tmp_path, epoch):
     """The OEM and OPM say TIME_SYSTEM = TDB, so their epoch is the orbit epoch's TDB reading: against ERFA's
@@ -138,16 +147,16 @@ def test_oem_and_opm_epochs_are_tdb(tmp_path, epoch):
     orbit["epoch"] = epoch
     (tmp_path / "orbit.json").write_text(json.dumps(orbit))
     assert main(["export", str(tmp_path / "orbit.json"), "--oem", str(tmp_path / "o.oem"),
-                 "--opm", str(tmp_path / "o.opm")]) == 0
+                 "--opm", str(tmp_path / "o.opm"), "--time-system", "TDB", "--duration", "0"]) == 0
     want = _erfa_tdb_of_utc(epoch)
     oem = ccsds_ndm.Oem.from_file(str(tmp_path / "o.oem"))
     opm = ccsds_ndm.Opm.from_file(str(tmp_path / "o.opm"))
     got = {"OEM": str(oem.segments[0].data.state_vector_epochs[0]) if hasattr(oem.segments[0].data, "state_vector_epochs")
            else str(oem.segments[0].metadata.start_time), "OPM": str(opm.segment.data.state_vector.epoch)}
     for kind, text in got.items():
-        when = datetime.fromisoformat(text.rstrip("Z")[:26])
+        when = _naive_iso(text)
         assert abs((when - want).total_seconds()) < 50e-6, f"{kind} epoch {text}, ERFA's TDB {want.isoformat()}"
-    utc = datetime.fromisoformat(epoch.rstrip("Z"))
+    utc = _naive_iso(epoch)
     assert 38.0 < (want - utc).total_seconds() < 47.0          # TDB - UTC: 38.98 s in 1968, 46.18 s in 1975
 
 
@@ -155,9 +164,10 @@ def test_export_cli_aem_and_errors(tmp_path, capsys):
     doc = _solution()
     write_solution(tmp_path / "s.json", doc)
     assert main(["export", str(tmp_path / "s.json"), "--aem", str(tmp_path / "s.aem"), "--duration", "10",
-                 "--step", "2"]) == 0
+                 "--step", "2", "--time-system", "UTC"]) == 0
     epochs, states = export.read_aem(tmp_path / "s.aem")
-    assert len(epochs) == 6 and epochs[-1] == "1968-09-25T02:55:36.000000"
+    # 10 SI seconds after 02:55:26 UTC: the 1968 UTC second was longer by 3.0e-8 (0.002592 s/day), 0.3 us in 10 s
+    assert len(epochs) == 6 and epochs[-1].startswith("1968-09-25T02:55:35.9999997"), epochs[-1]
     # no span given, orbit options on a solution: usage errors (exit 2), nothing written
     assert main(["export", str(tmp_path / "s.json"), "--aem", str(tmp_path / "t.aem")]) == 2
     assert main(["export", str(tmp_path / "s.json"), "--oem", str(tmp_path / "t.oem")]) == 2
@@ -202,5 +212,54 @@ def test_track_writes_aem_that_reads_back(tmp_path):
                  "--out", str(sol), "--aem", str(aem)]) == 0
     doc = json.loads(sol.read_text())
     epochs, states = export.read_aem(aem)
-    t = export.sample_times(0.0, float(len(epochs) - 1), 1.0)
+    t = export.sample_times(0.0, (len(epochs) - 1) * 0.05, 0.05)
     np.testing.assert_allclose(states, export.spin_states(doc["parameters"], t), atol=1e-9)
+
+
+def test_export_warns_for_half_a_turn_per_step_and_refuses_unknown_time_systems(tmp_path, capsys):
+    """Issue 18 item 2: ``--step 1`` is 1.77 ATS-3 spin turns (637 deg) between samples, so export warns on
+    stderr and says so in a COMMENT. An unknown ``--time-system`` is a usage error (exit 2), with nothing
+    written."""
+    write_solution(tmp_path / "s.json", _solution())
+    assert main(["export", str(tmp_path / "s.json"), "--aem", str(tmp_path / "s.aem"), "--duration", "4",
+                 "--step", "1"]) == 0
+    err = capsys.readouterr().err
+    assert "warning: the spin turns 637 deg between samples" in err, err
+    assert "COMMENT the spin turns at most 636.9 deg between samples: more than half a turn" in \
+        (tmp_path / "s.aem").read_text()
+    assert main(["export", str(tmp_path / "s.json"), "--aem", str(tmp_path / "t.aem"), "--duration", "4"]) == 0
+    assert "warning" not in capsys.readouterr().err
+    assert "COMMENT the spin turns at most 31.8 deg between samples\n" in (tmp_path / "t.aem").read_text()
+    assert main(["export", str(tmp_path / "s.json"), "--aem", str(tmp_path / "u.aem"), "--duration", "4",
+                 "--time-system", "GPS"]) == 2
+    assert "--time-system" in capsys.readouterr().err and not (tmp_path / "u.aem").exists()
+
+
+@pytest.mark.parametrize("bad", [{"force": {"degree": "four"}}, {"force": {"sun": 1}}, {"force": [4, 4]},
+                                 {"arc_tdb_s": [100.0]}, {"arc_tdb_s": [100.0, 0.0]}, {"time_scale": "UTC"}])
+def test_orbit_sampling_keys_that_cannot_be_used_exit_2(tmp_path, capsys, bad):
+    """A malformed ``force`` or ``arc_tdb_s`` (or a non-TDB orbit) is bad input: exit 2 naming the file and
+    the key, no message written."""
+    orbit, _, _ = _orbit()
+    orbit.update(bad)
+    (tmp_path / "orbit.json").write_text(json.dumps(orbit))
+    assert main(["export", str(tmp_path / "orbit.json"), "--oem", str(tmp_path / "o.oem")]) == 2
+    err = capsys.readouterr().err
+    assert str(tmp_path / "orbit.json") in err and next(iter(bad)) in err, err
+    assert not (tmp_path / "o.oem").exists()
+
+
+@pytest.mark.parametrize("opt", [["--step", "inf"], ["--start", "nan"], ["--duration", "inf"], ["--step", "0"]])
+def test_oem_sampling_options_must_be_finite(tmp_path, capsys, opt):
+    """``--step inf`` or a NaN ``--start`` for an OEM is a usage error (exit 2), not an internal error."""
+    orbit, _, _ = _orbit()
+    (tmp_path / "orbit.json").write_text(json.dumps(orbit))
+    assert main(["export", str(tmp_path / "orbit.json"), "--oem", str(tmp_path / "o.oem")] + opt) == 2
+    assert opt[0] in capsys.readouterr().err and not (tmp_path / "o.oem").exists()
+
+
+def test_aem_sampling_options_must_be_finite(tmp_path, capsys):
+    write_solution(tmp_path / "s.json", _solution())
+    assert main(["export", str(tmp_path / "s.json"), "--aem", str(tmp_path / "s.aem"), "--duration", "2",
+                 "--start", "nan"]) == 2
+    assert "--start" in capsys.readouterr().err and not (tmp_path / "s.aem").exists()

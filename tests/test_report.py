@@ -97,6 +97,19 @@ def test_batch_report_figures_and_summary(pass2):
     m = re.search(r"recomputed RMS residual ([\d.]+) us \(file: ([\d.]+) us\)", text)
     assert m and abs(float(m.group(1)) - float(m.group(2))) <= 0.1, m and m.groups()
     assert "spin axis of 2 data sets" in text
+    # ra/dec are derived from xi1, xi2 (not 'fixed'), their sigma the xi covariance propagated: on this
+    # axis near the pole sigma_dec = |d dec/d xi| sigma_xi, computed here from the analytic k3(xi1, xi2)
+    p, cov = doc["parameters"], doc["covariance"]
+    i, j = cov["labels"].index("xi1_deg"), cov["labels"].index("xi2_deg")
+    C = np.array(cov["matrix"], dtype=float)[np.ix_([i, j], [i, j])]
+    x1, x2 = math.radians(p["xi1_deg"]), math.radians(p["xi2_deg"])
+    # dec = asin(cos xi1 cos xi2): d dec / d(xi1, xi2) = -(sin xi1 cos xi2, cos xi1 sin xi2) / cos dec
+    g = -np.array([math.sin(x1) * math.cos(x2), math.cos(x1) * math.sin(x2)]) / math.cos(math.radians(p["dec_deg"]))
+    sigma_dec = math.sqrt(g @ C @ g) * 3600.0
+    m = re.search(r"\| dec_deg \| [-\d.]+ \| ([\d.]+) arcsec, derived from xi1, xi2 \|", text)
+    assert m, [ln for ln in text.splitlines() if "dec_deg" in ln]
+    assert float(m.group(1)) == pytest.approx(sigma_dec, rel=2e-3, abs=1e-3)
+    assert re.search(r"\| ra_deg \| [\d.]+ \| [\d.]+ arcsec \(RA x cos dec\), derived from xi1, xi2 \|", text)
 
 
 def test_timing_shift_of_one_star_stands_out(pass2):

@@ -171,3 +171,15 @@ def test_readings_around_steps():
     t = time_from_utc("1965-08-31T23:59:59.500000Z", np.array([0.45, 0.55, 0.6, 0.65]))
     assert utc_iso(t) == ["1965-08-31T23:59:59.950000Z", "1965-08-31T23:59:59.950000Z",
                           "1965-09-01T00:00:00.000000Z", "1965-09-01T00:00:00.050000Z"], utc_iso(t)
+
+
+@pytest.mark.parametrize("text", ["1968-09-25T03:55:26.5+01:00", "1968-09-24T21:25:26.5-0530",
+                                  "1968-09-25 02:55:26.5 UTC", "1968-09-25T02:55:26.5+00:00"])
+def test_an_offset_names_the_same_instant_on_every_python(text):
+    """An ISO epoch with a UTC offset is the instant of the same reading less the offset (calendar arithmetic:
+    03:55:26.5 at +01:00 and 21:25:26.5 the day before at -05:30 are 02:55:26.5Z), on Python 3.10 too, whose
+    ``datetime.fromisoformat`` refuses a 1-digit fraction and whose old fallback therefore failed (issue 17);
+    a leap second keeps its 60 under an offset."""
+    assert utc_iso(time_from_utc(text)) == "1968-09-25T02:55:26.500000Z"
+    assert tai_minus_utc_s(text) == tai_minus_utc_s("1968-09-25T02:55:26.5Z")
+    assert utc_iso(time_from_utc("1972-07-01T01:59:60.25+02:00")) == "1972-06-30T23:59:60.250000Z"

@@ -9,13 +9,15 @@ Draws the PNG figures of :mod:`spintrack.filters.report.figures` into ``DIR`` wi
 ``DIR/report.md`` linking them. The configuration defaults to the one the
 tape names in its ``config`` metadata (simulated tapes do). Labels come from
 ``--labels``, ``--truth`` (which also adds the truth axis and NEES), else
-identification. Importing this module does not import jax or matplotlib.
+identification. A sun-earth (Explorer XI, ``explorer-spin``) solution gets the figures of
+:mod:`spintrack.filters.report.sun_earth` instead (spike and earth-edge residuals, the axis on the
+sky). Importing this module does not import jax or matplotlib.
 """
 from __future__ import annotations
 
 import sys
 
-from spintrack.filters.cli.common import EXIT_OK, UsageError
+from spintrack.filters.cli.common import EXIT_OK, UsageError, output_folder
 
 
 def register(subparsers) -> None:
@@ -33,7 +35,8 @@ def register(subparsers) -> None:
     p.add_argument("--no-filter-rerun", action="store_true",
                    help="filter solutions: skip re-running the filter for the per-update NIS series")
     p.add_argument("--quiet", action="store_true", help="nothing on standard error but errors")
-    p.set_defaults(func=cmd_report, paths=(("solution", "tape", "config", "labels", "truth"), ("plots",)))
+    p.set_defaults(func=cmd_report, paths=(("solution", "tape", "config", "labels", "truth"), ("plots",)),
+                   out_dirs=("plots",))
 
 
 def cmd_report(args) -> int:
@@ -48,18 +51,33 @@ def cmd_report(args) -> int:
         raise UsageError("give --labels or --truth, not both")
     doc = read_solution(args.solution)
     tape = read_tape(args.tape)
-    config = report_inputs.config_for(tape, args.config)
+    config = report_inputs.config_for(tape, args.config, tape_path=args.tape)
     from spintrack.filters.cli.progress import stage
 
+    from spintrack.filters.report import sun_earth
+
+    if sun_earth.is_sun_earth(doc, config):
+        if args.labels:
+            raise UsageError("--labels does not apply to a sun-earth solution (the observations label themselves)")
+        with stage("report: sun-earth residuals", quiet=args.quiet):
+            inputs = sun_earth.gather(doc, tape, config, Path(args.tape).name, truth_path=args.truth)
+        with stage("report: figures", total=2, quiet=args.quiet) as advance:
+            result = sun_earth.build_report(inputs, args.plots, progress=advance)
+        if not args.quiet:
+            names = ", ".join(p.name for p in result["figures"].values())
+            print(f"spintrack: report: {len(result['figures'])} figures ({names}) and {result['summary']}",
+                  file=sys.stderr)
+        return EXIT_OK
     rerun = report_inputs.is_filter(doc) and not args.no_filter_rerun
     what = ("labels" if args.labels or args.truth else "identification") + (", filter re-run" if rerun else "")
     with stage(f"report: residuals ({what})", quiet=args.quiet):
         inputs = report_inputs.gather(doc, tape, config, Path(args.tape).name, labels_path=args.labels,
                                       truth_path=args.truth, filter_series=not args.no_filter_rerun)
     with stage("report: figures", total=6 if inputs.filter_series is not None else 4, quiet=args.quiet) as advance:
-        result = build_report(inputs, args.plots, progress=advance)
+        # into the call's staging folder: DIR gets the figures and report.md together when the call succeeds
+        result = build_report(inputs, output_folder(args, "plots"), progress=advance)
     if not args.quiet:
         names = ", ".join(p.name for p in result["figures"].values())
-        print(f"spintrack: report: {len(result['figures'])} figures ({names}) and {result['summary']}",
-              file=sys.stderr)
+        print(f"spintrack: report: {len(result['figures'])} figures ({names}) and "
+              f"{Path(args.plots) / result['summary'].name}", file=sys.stderr)
     return EXIT_OK

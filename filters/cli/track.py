@@ -7,13 +7,18 @@
                     [--axis-noise ARCSEC_PER_SQRT_H] [--labels-from-truth]
 
 ``TAPE`` may be ``-``: rows are read from standard input as they arrive
-(:func:`spintrack.filters.io.tape_reader.iter_tape`); a line that does not parse is reported on
-standard error (file, line, reason) and skipped, tracking continues. One engine serves both
+(:class:`spintrack.filters.io.tape_reader.LiveRows`); a line that does not parse (bad bytes
+included), a row that goes back in time and an isolated time jump are reported on standard error
+(file, line, reason) and skipped, tracking continues, and the counts per reason end the run (and
+the solution's ``input_dropped``); standard input without a pulse is bad input ("no pulses read
+from stdin", exit 2). One engine serves both
 (:class:`spintrack.filters.scanner.scan_engine.ScanTracker`): a data set is tracked when it ends (a
 row of the next set, or the end of the input), so a file and the same rows from standard input give
-bit-identical solutions. With ``--stream`` each state update is printed as one JSON line on standard
-output when its data set has been tracked (time, tape line, source, slit, innovation, NIS, the
-posterior state at the update's time and its 1-sigma). The final estimate is referred back to the tape
+bit-identical solutions. With ``--stream`` each state update is printed as one
+``spintrack-stream/1`` JSON line on standard output when its data set has been tracked (time, tape
+row, source, slit, innovation, NIS, the posterior state at the update's time with its azimuth there
+``s_deg``, its 1-sigma, and the epoch's ``s0_deg``; docs/schemas/stream-line.schema.json). The
+final estimate is referred back to the tape
 epoch (``s0_deg`` in [0, 360)) and written as ``spintrack-solution/1`` with the ``consistency`` block
 (:mod:`spintrack.filters.estimation.consistency`); ``--truth`` adds NEES against a simulation truth
 (and, with ``--labels-from-truth``, initialises from its labels instead of identification). Default
@@ -24,7 +29,7 @@ from __future__ import annotations
 
 import sys
 
-from spintrack.filters.cli.common import EXIT_OK, UsageError, read_truth
+from spintrack.filters.cli.common import EXIT_OK, UsageError, aem_sampling, read_truth
 
 
 def register(subparsers) -> None:
@@ -36,7 +41,8 @@ def register(subparsers) -> None:
     p.add_argument("--config", required=True, help="configuration (TOML), or a bundled one by name (ats3-scns, ...)")
     p.add_argument("--filter", default="ekf", choices=("ekf", "ukf"), help="filter (default ekf)")
     p.add_argument("--out", required=True, help="output solution (JSON)")
-    p.add_argument("--stream", action="store_true", help="one JSON line per state update on standard output")
+    p.add_argument("--stream", action="store_true",
+                   help="one JSON line per state update on standard output (spintrack-stream/1)")
     p.add_argument("--smooth", action="store_true", help="RTS fixed-interval smoother over the pass")
     p.add_argument("--truth", help="simulation truth (spintrack-truth/1): NEES in the consistency block")
     p.add_argument("--labels-from-truth", action="store_true",
@@ -47,7 +53,8 @@ def register(subparsers) -> None:
     p.add_argument("--inflate", type=float, default=100.0,
                    help="initial covariance = batch covariance of the first data set times this (default 100)")
     p.add_argument("--aem", help="also write a CCSDS AEM (KVN, SPIN) of the final estimate over the pass")
-    p.add_argument("--aem-step", type=float, default=1.0, help="AEM sample step in seconds (default 1)")
+    p.add_argument("--aem-step", type=float, default=0.05,
+                   help="AEM sample step in seconds (default 0.05: 32 deg of ATS-3 spin)")
     p.set_defaults(func=cmd_track, paths=(("tape", "config", "truth"), ("out", "aem")))
 
 
@@ -89,23 +96,23 @@ class StandardInput:
 
 
 def _rows_from_stdin(name="<stdin>"):
-    """(TapeStream, StandardInput, generator of rows) skipping unparsable lines with a message on stderr."""
-    from spintrack.models.errors import InputError
-    from spintrack.filters.io.tape_reader import iter_tape
+    """(TapeStream, StandardInput, :class:`~spintrack.filters.io.tape_reader.LiveRows`): the rows of standard input,
+    bad lines and isolated time jumps skipped with a message on standard error and counted."""
+    from spintrack.filters.io.tape_reader import LiveRows, iter_tape
 
     source = StandardInput(sys.stdin.fileno())
     ts = iter_tape(source, name)
 
-    def rows():
-        while True:
-            try:
-                for row in ts:
-                    yield row
-                return
-            except InputError as exc:
-                print(f"spintrack: warning: rejected {exc} (tracking continues)", file=sys.stderr, flush=True)
+    def warn(line, message):
+        print(f"spintrack: warning: rejected {message} (tracking continues)", file=sys.stderr, flush=True)
 
-    return ts, source, rows()
+    return ts, source, LiveRows(ts, warn)
+
+
+def dropped_text(dropped: dict) -> str:
+    """``"3 rows dropped: 2 not valid UTF-8, 1 isolated time jump"`` of :attr:`spintrack.filters.io.tape_reader.LiveRows.dropped`."""
+    n = sum(dropped.values())
+    return f"{n} row{'s' * (n != 1)} dropped: " + ", ".join(f"{v} {k}" for k, v in sorted(dropped.items()))
 
 
 def _layout(args, config):
@@ -130,21 +137,37 @@ def _truth_labels(truth):
     return lambda idx: ([src[i] for i in idx], sl[idx])
 
 
-def _stream_updates(free):
-    """``on_update(up, state, provisional=False)`` printing one JSON line per state update on standard output
-    (``--stream``): the update, the posterior state at its time and its 1-sigma; ``provisional`` marks the lines of
-    a data set still arriving (:meth:`ScanTracker.provisional`), which its final lines follow when it ends."""
+STREAM_FORMAT = "spintrack-stream/1"    # the "format" of every --stream line (docs/schemas/stream-line.schema.json)
+
+
+def _state_key(k: str) -> str:
+    """The name of a state component at the line's time: the azimuth there is ``s_deg`` (``s0_deg`` is the epoch's)."""
+    return "s_deg" if k == "s0_deg" else k
+
+
+def _stream_updates(layout):
+    """``on_update(up, state, provisional=False)`` printing one ``spintrack-stream/1`` JSON line per state update on
+    standard output (``--stream``; docs/formats.md section "Stream lines", docs/schemas/stream-line.schema.json): the
+    update, the posterior state at its time ``t`` (the azimuth there as ``s_deg``, s(t) mod 360, the rates at
+    ``t``) and its 1-sigma, and ``s0_deg``, the azimuth at the tape epoch that the state implies; ``provisional``
+    marks the lines of a data set still arriving (:meth:`ScanTracker.provisional`), which its final lines follow
+    when it ends."""
     import json
     import math
 
+    from spintrack.filters.scanner.state import epoch_estimate
+
     out = sys.stdout
+    names = [_state_key(k) for k in layout.free]
 
     def on_update(up, st, provisional=False):
-        line = {"t": up.t, "row": up.row, "set": up.set_id, "source": up.source, "slit": up.slit,
-                "innovation_us": up.innovation_s * 1e6, "nis": up.nis,
-                "state": {k: float(v) for k, v in zip(free, st.x)},
-                "sigma": {k: float(math.sqrt(max(st.P[i, i], 0.0))) for i, k in enumerate(free)},
+        line = {"format": STREAM_FORMAT, "t": up.t, "row": up.row, "set": up.set_id, "source": up.source,
+                "slit": up.slit, "innovation_us": up.innovation_s * 1e6, "nis": up.nis,
+                "state": {k: float(v) for k, v in zip(names, st.x)},
+                "sigma": {k: float(math.sqrt(max(st.P[i, i], 0.0))) for i, k in enumerate(names)},
                 "provisional": provisional}
+        if layout.i_s is not None:
+            line["s0_deg"] = float(epoch_estimate(layout, st)[0]["s0_deg"])
         out.write(json.dumps(line) + "\n")
         out.flush()
 
@@ -179,10 +202,13 @@ def _print_event(e):
           file=sys.stderr, flush=True)
 
 
-def solution_document(res, cons, epoch, config, layout, args, noise) -> dict:
+def solution_document(res, cons, epoch, config, layout, args, noise, dropped=None) -> dict:
     """The ``spintrack-solution/1`` document of a :class:`spintrack.filters.scanner.results.TrackResult`
     (smoothed with ``--smooth``), its consistency block ``cons``, the engine and process noise, and a
-    warning when the model does not fit the pulses."""
+    warning when the model does not fit the pulses. The rows left out are counted (only when there are any):
+    ``isolated_rows`` (isolated in time, :meth:`~spintrack.filters.scanner.tracker.Tracker.isolated`) and
+    ``input_dropped`` (standard input's lines skipped, reason -> rows: ``dropped``, ``LiveRows.dropped``), each
+    with a warning."""
     import numpy as np
 
     from spintrack.filters.estimation.parameters import model_parameters
@@ -222,6 +248,12 @@ def solution_document(res, cons, epoch, config, layout, args, noise) -> dict:
         warnings.append(f"the model does not fit these pulses: {doc['divergences']} divergences, "
                         f"{len(res.updates)} of {res.n_pulses} pulses used (the windowed NIS rose above its bound "
                         f"after every re-acquisition){hint}")
+    if res.n_isolated:
+        doc["isolated_rows"] = int(res.n_isolated)
+        warnings.append(f"{res.n_isolated} row(s) isolated in time left out (far from the rest of their data set)")
+    if dropped:
+        doc["input_dropped"] = dict(sorted(dropped.items()))
+        warnings.append(f"standard input: {dropped_text(dropped)}")
     if warnings:
         doc["warnings"] = warnings
     return doc
@@ -237,6 +269,8 @@ def cmd_track(args) -> int:
     from spintrack.models.errors import InputError
     from spintrack.filters.io.solution import write_solution
 
+    if args.aem:
+        aem_sampling(args.aem_step)
     config = load_config(args.config)
     if config.sensor.type == "sun-earth":  # Explorer XI sun/earth rows (issue 7)
         from spintrack.filters.cli.track_sun_earth import run as run_sun_earth
@@ -248,15 +282,17 @@ def cmd_track(args) -> int:
     settings = FilterSettings(kind=args.filter, sigma_us=config.sensor.transit_sigma_us, process=noise)
     truth = read_truth(args.truth) if args.truth else None
 
-    tape = rows = None
+    tape = rows = live = None
     if args.tape == "-":
-        ts, source, rows = _rows_from_stdin()
-        epoch = ts.epoch
+        ts, source, live = _rows_from_stdin()
+        rows, epoch = iter(live), ts.epoch
     else:
         from spintrack.filters.io.tape_reader import read_tape
 
         tape = read_tape(args.tape)
         epoch = tape.epoch
+        if args.aem:
+            aem_sampling(args.aem_step, tape, args.tape)
 
     rotation = None
     if config.frame == "mean-of-date":
@@ -268,13 +304,18 @@ def cmd_track(args) -> int:
     init = batch_initializer(config, layout.free, labels=labels, rotation=rotation, frame=config.frame)
 
     engine = ScanTracker(epoch, config, layout.free, settings, initializer=init, inflate=args.inflate,
-                         rotation=rotation, on_update=_stream_updates(layout.free) if args.stream else None,
+                         rotation=rotation, on_update=_stream_updates(layout) if args.stream else None,
                          on_event=_print_event)
     try:
         if rows is None:
             engine.push_rows(tape.set_id, tape.t, tape.kind, tape.width)
         else:
             _track_stdin(engine, source, rows, engine.on_update)
+            if live.dropped:
+                print(f"spintrack: track: <stdin>: {dropped_text(live.dropped)}", file=sys.stderr, flush=True)
+            if engine.tr.n_pulses == 0:
+                raise InputError("<stdin>", None, "no pulses read from stdin" + (
+                    f" ({dropped_text(live.dropped)})" if live.dropped else ""))
         res = engine.finish(smooth=args.smooth)
     except RuntimeError as exc:
         raise InputError(args.tape if args.tape != "-" else "<stdin>", None, str(exc)) from None
@@ -283,14 +324,13 @@ def cmd_track(args) -> int:
     if truth is not None:
         errors, covs = truth_state_errors(res, {k: float(v) for k, v in truth["parameters"].items()})
     cons = consistency_block(res.updates, errors, covs)
-    doc = solution_document(res, cons, epoch, config, layout, args, noise)
+    doc = solution_document(res, cons, epoch, config, layout, args, noise, live.dropped if live else None)
     write_solution(args.out, doc)
     if args.aem:
         from spintrack.filters.io import ccsds as export
 
-        if not args.aem_step > 0:
-            raise UsageError("--aem-step must be > 0")
         span = max((float(u.t) for u in res.updates), default=0.0)
+        aem_sampling(args.aem_step, None, args.tape if args.tape != "-" else None, span_s=span)
         export.write_aem(args.aem, doc, export.sample_times(0.0, span, args.aem_step))
     print(f"spintrack: track: {len(res.updates)} updates of {res.n_pulses} pulses, NIS mean "
           f"{cons['nis_mean']:.3f} (95 % {cons['nis_bounds95'][0]:.3f}-{cons['nis_bounds95'][1]:.3f}"

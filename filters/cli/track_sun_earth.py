@@ -98,7 +98,7 @@ def initialise(data, config, layout, inflate: float):
 
 
 def rows_of(data):
-    """:class:`SunEarthRows` from a SunEarthTape: a time row per spike, an amplitude row where
+    """:class:`~spintrack.filters.explorer.sun_earth_model.SunEarthRows` from a SunEarthTape: a time row per spike, an amplitude row where
     present, an earth row per edge (channel decided by the filter)."""
     from spintrack.filters.explorer.sun_earth_model import KIND_AMPLITUDE, KIND_EARTH, KIND_SUN, SunEarthRows
 
@@ -149,19 +149,27 @@ def _settings(args, config):
     return noise, SunEarthSettings.from_config(config, kind=args.filter, process=noise, **extra)
 
 
+STREAM_FORMAT = "spintrack-sun-earth-stream/1"   # docs/schemas/sun-earth-stream-line.schema.json
+
+
 def _stream_updates(free):
-    """``on_update(up, f)`` printing one JSON line per used row on standard output (``--stream``)."""
+    """``on_update(up, f)`` printing one ``spintrack-sun-earth-stream/1`` JSON line per used row on standard output
+    (``--stream``; docs/formats.md, "Stream lines"): the row, its innovation and NIS, the state at the row's time
+    ``t`` (the spin azimuth there as ``s_deg``, s(t) mod 360) and its 1-sigma, and ``s0_deg``, the azimuth at the
+    tape epoch that the state implies."""
     from spintrack.filters.explorer.sun_earth_model import KIND_NAMES
 
     out = sys.stdout
+    names = ["s_deg" if k == "s0_deg" else k for k in free]
 
     def on_update(up, f):
         if not up.used:
             return
-        line = {"t": up.t, "row": up.row, "kind": KIND_NAMES[up.kind], "channel": up.channel,
-                "innovation": up.innovation, "nis": up.nis,
-                "state": {k: float(v) for k, v in zip(free, f.x)},
-                "sigma": {k: float(math.sqrt(max(f.P[i, i], 0.0))) for i, k in enumerate(free)}}
+        line = {"format": STREAM_FORMAT, "t": up.t, "row": up.row, "kind": KIND_NAMES[up.kind],
+                "channel": up.channel, "innovation": up.innovation, "nis": up.nis,
+                "state": {k: float(v) for k, v in zip(names, f.x)},
+                "sigma": {k: float(math.sqrt(max(f.P[i, i], 0.0))) for i, k in enumerate(names)},
+                "s0_deg": float(f.epoch_estimate()[0]["s0_deg"])}
         out.write(json.dumps(line) + "\n")
         out.flush()
 

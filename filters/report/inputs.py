@@ -12,7 +12,6 @@ only summaries of NIS; the per-update series is recomputed by running the same f
 """
 from __future__ import annotations
 
-import json
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -45,20 +44,67 @@ class ReportInputs:
     notes: list = field(default_factory=list)
 
 
-def config_for(tape, config_path=None):
-    """The configuration: ``config_path``, else the tape's ``config`` metadata
-    (relative to the bundled data/ directory, as ``spintrack simulate`` writes it)."""
+def config_for(tape, config_path=None, tape_path=None):
+    """The configuration: ``config_path``, else the one the tape's ``# config:`` line names
+    (:func:`tape_config_path`)."""
     from spintrack.filters.io.config import load_config
     from spintrack.models.errors import InputError
-    from spintrack.models.paths import data_dir
 
     if config_path:
         return load_config(config_path)
+    where = str(tape_path) if tape_path not in (None, "-") else "<tape>"
+    path, line = tape_config_path(tape, tape_path)
+    try:
+        return load_config(path)
+    except InputError as exc:
+        # the file was chosen by the tape, not by the user: say where, never what it holds
+        raise InputError(where, line, f"the configuration its '# config:' line names, {path}, is not a valid "
+                                      f"configuration (line {exc.line or '-'}); check it with --config {path}") from None
+
+
+def tape_config_path(tape, tape_path=None):
+    """``(path, line)``: the file the tape's ``# config:`` line names, and that line's number.
+
+    A path taken from a file is trusted only inside the tape's folder or the bundled data
+    (issue 16, item 8): the name must be relative, end in ``.toml`` and stay, once resolved
+    (``..`` and links followed), inside the tape's folder (looked at first) or the bundled
+    ``data/`` (where ``spintrack simulate`` points, ``sensors/ats3-scns.toml``). Anything else
+    is an :class:`~spintrack.models.errors.InputError` naming the tape and the line; nothing of the named file is read."""
+    from spintrack.models.errors import InputError
+    from spintrack.models.paths import data_dir
+
+    where = str(tape_path) if tape_path not in (None, "-") else "<tape>"
+    line = _metadata_line(tape_path, "config")
     name = tape.metadata.get("config")
     if not name:
-        raise InputError("<tape>", None, "the tape names no configuration: give --config CFG")
-    path = Path(name) if Path(name).is_absolute() else data_dir() / name
-    return load_config(path)
+        raise InputError(where, None, "the tape names no configuration: give --config CFG")
+    given = Path(name)
+    if given.is_absolute() or given.drive or given.suffix != ".toml":
+        raise InputError(where, line, f"its '# config:' line names {name!r}: only a relative .toml file in the "
+                                      f"tape's folder or the bundled data is followed; give --config CFG")
+    folders = ([Path(tape_path).resolve().parent] if where != "<tape>" else []) + [data_dir().resolve()]
+    for folder in folders:
+        candidate = (folder / given).resolve()
+        if candidate.is_relative_to(folder) and candidate.is_file():
+            return candidate, line
+    raise InputError(where, line, f"its '# config:' line names {name!r}, which is not a file inside the tape's "
+                                  f"folder or the bundled data; give --config CFG")
+
+
+def _metadata_line(tape_path, key):
+    """The line number of ``# key:`` in the tape's header (None if it cannot be found)."""
+    if tape_path in (None, "-"):
+        return None
+    try:
+        with open(tape_path, encoding="utf-8", errors="replace") as fh:
+            for number, text in enumerate(fh, start=1):
+                if not text.startswith("#"):
+                    return None
+                if text[1:].split(":", 1)[0].strip() == key:
+                    return number
+    except OSError:
+        return None
+    return None
 
 
 def labels_for(tape, config, labels_path=None, truth_path=None):
@@ -181,7 +227,9 @@ def gather(doc, tape, config, tape_name, labels_path=None, truth_path=None, filt
     idx = np.flatnonzero(pulse)
     truth = None
     if truth_path:
-        truth = json.loads(Path(truth_path).read_text(encoding="utf-8"))
+        from spintrack.models.errors import read_json
+
+        truth = read_json(truth_path)
     inputs = ReportInputs(
         solution=doc, tape_name=tape_name, epoch=doc["epoch"], method=str(doc["method"]),
         t_s=obs.t, residual_us=r_us, source=list(obs.source), slit=obs.slit, set_id=obs.set_id, rejected=rejected,

@@ -38,6 +38,28 @@ def _fmt_sigma(key, sig):
     return f"{sig:.3g}"
 
 
+def derived_axis_sigmas(doc) -> dict:
+    """``{"ra_deg": text, "dec_deg": text}``: the spin axis's RA/Dec are derived from xi1, xi2 (never fixed
+    nor free themselves); their 1-sigma propagated from the xi block of the solution's covariance."""
+    from spintrack.filters.estimation.batch import axis_ra_dec_sigma
+
+    p = doc["parameters"]
+    if "xi1_deg" not in p or "xi2_deg" not in p:
+        return {}
+    cov = doc.get("covariance") or {}
+    labels, matrix = cov.get("labels") or [], cov.get("matrix")
+    if not labels:   # no covariance in the file: the free xi sigmas alone
+        sg = doc.get("sigma") or {}
+        labels = [k for k in ("xi1_deg", "xi2_deg") if sg.get(k) is not None]
+        matrix = np.diag([sg[k] ** 2 for k in labels]) if labels else None
+    _, _, s_ra, s_dec = axis_ra_dec_sigma(p, labels, matrix)
+    if s_ra is None:
+        return {"ra_deg": "derived from xi1, xi2 (fixed axis)" if not set(labels) & {"xi1_deg", "xi2_deg"}
+                else "derived from xi1, xi2", "dec_deg": "derived from xi1, xi2"}
+    return {"ra_deg": f"{s_ra * fg.ARCSEC:.3f} arcsec (RA x cos dec), derived from xi1, xi2",
+            "dec_deg": f"{s_dec * fg.ARCSEC:.3f} arcsec, derived from xi1, xi2"}
+
+
 def _parameter_lines(inp: ReportInputs) -> list:
     """The heading, the parameter table and (with a truth) the errors in sigma."""
     doc = inp.solution
@@ -46,9 +68,14 @@ def _parameter_lines(inp: ReportInputs) -> list:
              f"Solution method **{inp.method}**, model {doc.get('model')}, frame {doc.get('frame')}, "
              f"epoch {inp.epoch}. Labels from {inp.labels_from}.", "", "## Parameters", "",
              "| parameter | value | 1-sigma |", "|---|---|---|"]
+    derived = derived_axis_sigmas(doc)
     for k, v in p.items():
         s = sg.get(k)
-        lines.append(f"| {k} | {v:.8f} | {_fmt_sigma(k, s) if k in doc.get('free', []) else 'fixed'} |")
+        if k in derived:
+            txt = derived[k]
+        else:
+            txt = _fmt_sigma(k, s) if k in doc.get("free", []) else "fixed"
+        lines.append(f"| {k} | {v:.8f} | {txt} |")
     if inp.truth is not None:
         lines += ["", "Against the simulation truth: " + ", ".join(
             f"{k} {((p[k] - inp.truth['parameters'][k] + 180) % 360 - 180 if k == 's0_deg' else p[k] - inp.truth['parameters'][k]) / sg[k]:+.2f} sigma"
@@ -61,10 +88,12 @@ def _transit_lines(inp: ReportInputs, stats: dict) -> list:
     doc = inp.solution
     used = ~inp.rejected
     rms = float(np.sqrt(np.mean(inp.residual_us[used] ** 2))) if used.any() else float("nan")
+    file_rms = doc.get("rms_residual_us")                  # null (formats.md) when it could not be computed
+    file_rms = float("nan") if file_rms is None else file_rms
     srcs = sorted({s for s, u in zip(inp.source, used) if u})
     lines = ["", "## Transits", "",
              f"- {int(used.sum())} transits used of {len(inp.source)} labelled ({doc.get('n_pulses')} pulses on the tape); "
-             f"recomputed RMS residual {rms:.1f} us (file: {doc.get('rms_residual_us', float('nan')):.1f} us); "
+             f"recomputed RMS residual {rms:.1f} us (file: {file_rms:.1f} us); "
              f"3-sigma band +-{3 * inp.sigma_us:.0f} us.",
              f"- sources used ({len(srcs)}): {', '.join(srcs)}.",
              f"- rejected transits: {int(inp.rejected.sum())}"
@@ -143,11 +172,13 @@ def summary_markdown(inp: ReportInputs, figures: dict, stats: dict) -> str:
 
 def build_report(inp: ReportInputs, out_dir, progress=None) -> dict:
     """Draw every figure that applies into ``out_dir`` and write ``report.md``
-    (``progress(1)`` after each figure, if given); returns ``{"figures": {name: path}, "summary": path, "stats": {...}}``."""
-    from spintrack.models.atomic import atomic_write
+    (``progress(1)`` after each figure, if given); returns ``{"figures": {name: path}, "summary": path, "stats": {...}}``.
+    The figures and report.md are one set of outputs (:func:`spintrack.models.atomic.one_set`): all of them
+    are written, or, if one fails, none. ``out_dir`` is created if missing (its parent must exist)."""
+    from spintrack.models.atomic import atomic_write, one_set
 
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    out.mkdir(exist_ok=True)
     figures, stats = {}, {}
 
     def add(name, fn):
@@ -159,15 +190,16 @@ def build_report(inp: ReportInputs, out_dir, progress=None) -> dict:
         if progress is not None:
             progress(1)
 
-    add("residuals", fg.plot_residuals)
-    add("residual_means", fg.plot_residual_means)
-    add("pulse_map", fg.plot_pulse_map)
-    add("sky_track", fg.plot_sky_track)
-    stats["sky"] = stats.pop("sky_track")
-    if inp.filter_series is not None:
-        add("nis", fg.plot_nis)
-        add("whiteness", fg.plot_whiteness)
-    text = summary_markdown(inp, figures, stats)
-    with atomic_write(out / "report.md") as handle:
-        handle.write(text)
+    with one_set():
+        add("residuals", fg.plot_residuals)
+        add("residual_means", fg.plot_residual_means)
+        add("pulse_map", fg.plot_pulse_map)
+        add("sky_track", fg.plot_sky_track)
+        stats["sky"] = stats.pop("sky_track")
+        if inp.filter_series is not None:
+            add("nis", fg.plot_nis)
+            add("whiteness", fg.plot_whiteness)
+        text = summary_markdown(inp, figures, stats)
+        with atomic_write(out / "report.md") as handle:
+            handle.write(text)
     return {"figures": {k: out / v[0] for k, v in figures.items()}, "summary": out / "report.md", "stats": stats}

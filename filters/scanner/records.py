@@ -3,7 +3,7 @@
 :func:`commit` lands a data set's updates in the filter: its raw history lists hold the per-set stacks until read
 (:class:`LazyRows`), its :class:`~spintrack.filters.scanner.filter.Update` records are created in bulk when first read
 (:class:`LazyUpdates`), and the per-set arrays are kept beside them (``_scan_parts``) for :func:`scan_column` and
-for :func:`history_from_parts`, which builds :attr:`Filter.history` from them in one conversion. So
+for :func:`history_from_parts`, which builds :attr:`Filter.history <spintrack.filters.scanner.filter.Filter.history>` from them in one conversion. So
 :func:`~spintrack.filters.scanner.results.result_of` (RTS smoother, consistency block) reads the filter as it is.
 """
 from __future__ import annotations
