@@ -212,9 +212,14 @@ def test_agrees_with_scipy_least_squares(day269):
     peer = least_squares(fun, x0, jac=jac, method="lm", x_scale="jac", xtol=1e-15, ftol=1e-15, gtol=1e-15)
     ours = batch.solve(obs, start, NINE, reject_k=None)
     x_ours = np.array([ours.parameters[k] for k in labels])
-    # both at the minimum: our sum of squares no larger than scipy's beyond the round-off of the sum
-    cost_ours, cost_peer = float(np.sum(fun(x_ours) ** 2)), float(np.sum(fun(peer.x) ** 2))
-    assert cost_ours <= cost_peer * (1.0 + 1e-12), (cost_ours, cost_peer)
+    # both at the minimum: our sum of squares no larger than scipy's beyond its round-off. A residual is a
+    # difference of times ~|t| s, good to ~eps |t|, so sum r^2 is good to ~2 eps sqrt(sum (r t)^2) (random
+    # signs; 4.3e-12 of the sum here, and a 1e-15 relative change of x moves it by ~2e-12); 4 of those.
+    # scipy 1.18's LM (Python 3.13) ends 1.4e-12 of the sum below ours, 0.34 of one such unit (issue 17)
+    r_ours = fun(x_ours)
+    cost_ours, cost_peer = float(np.sum(r_ours ** 2)), float(np.sum(fun(peer.x) ** 2))
+    round_off = 2.0 * np.finfo(float).eps * math.sqrt(float(np.sum((r_ours * obs.t) ** 2)))
+    assert cost_ours <= cost_peer + 4.0 * round_off, (cost_ours, cost_peer, round_off)
     # in units of each parameter's sigma: a step of d sigma changes chi-square by d^2, and chi-square
     # (~N = 892 here) is computed to ~N eps sqrt(N) ~ 6e-12, so no minimiser can place the minimum better
     # than d ~ sqrt(6e-12) ~ 2.4e-6 sigma; 1e-5 sigma leaves a factor 4 (scipy 1.17's LM stops ~1e-6 away)

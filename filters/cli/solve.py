@@ -24,7 +24,7 @@ from __future__ import annotations
 
 import sys
 
-from spintrack.filters.cli.common import EXIT_OK, UsageError
+from spintrack.filters.cli.common import EXIT_OK, UsageError, aem_sampling
 
 
 def register(subparsers) -> None:
@@ -46,12 +46,15 @@ def register(subparsers) -> None:
     p.add_argument("--reject-k", type=float, default=2.0,
                    help="reject transits beyond this multiple of the RMS and re-solve (default 2, as SCAT; 0: none)")
     p.add_argument("--aem", help="also write a CCSDS AEM (KVN, SPIN) sampled over the tape's span")
-    p.add_argument("--aem-step", type=float, default=1.0, help="AEM sample step in seconds (default 1)")
+    p.add_argument("--aem-step", type=float, default=0.05,
+                   help="AEM sample step in seconds (default 0.05: 32 deg of ATS-3 spin)")
     p.add_argument("--quiet", action="store_true", help="no summary on standard error")
     p.set_defaults(func=cmd_solve, paths=(("tape", "config", "labels", "truth"), ("out", "aem")))
 
 
 def cmd_solve(args) -> int:
+    import numpy as np
+
     from spintrack.filters.estimation import batch, observations, parameters
     from spintrack.filters.io.config import load_config
     from spintrack.models.errors import InputError
@@ -59,7 +62,11 @@ def cmd_solve(args) -> int:
     from spintrack.filters.io.tape_reader import read_tape
     from spintrack.models.attitude import model_by_name
 
+    if args.aem:
+        aem_sampling(args.aem_step)
     tape = read_tape(args.tape)
+    if args.aem:
+        aem_sampling(args.aem_step, tape, args.tape)
     config = load_config(args.config)
     if config.sensor.type == "sun-earth":
         from spintrack.filters.cli.solve_sun_earth import run as run_sun_earth
@@ -107,10 +114,23 @@ def cmd_solve(args) -> int:
     if len(obs) < len(free) + 1:
         raise InputError(args.tape, None, f"only {len(obs)} labelled star/planet transits for {len(free)} free parameters")
 
-    start = starting_values(obs, config, model, ident, rotation, free)
     reject_k = args.reject_k if args.reject_k and args.reject_k > 0 else None
     sigma_us = config.sensor.transit_sigma_us
-    sol = batch.solve(obs, start, free, model=model, sigma_us=sigma_us, reject_k=reject_k, joint=args.joint)
+
+    def solve_free(names_free):
+        return batch.solve(obs, starting_values(obs, config, model, ident, rotation, list(names_free)),
+                           list(names_free), model=model, sigma_us=sigma_us, reject_k=reject_k, joint=args.joint)
+
+    if args.free or model.name != "fixed-axis":
+        sol = solve_free(free)
+    else:   # the configuration's default: widened when the residuals show it does not fit (issue 14)
+        from spintrack.filters.estimation.free_set import solve_with_default_free
+
+        sol, chosen, note = solve_with_default_free(solve_free, free, names)
+        free = list(chosen)
+        if note:
+            sol.warnings.append(note)
+    start = starting_values(obs, config, model, ident, rotation, free)
     extra = {"labels_from": "labels" if args.labels else "truth" if args.truth else "identification",
              "skipped": dict(obs.skipped)}
     summaries = [batch.format_summary(sol, "joint solution" if args.joint else "batch solution")]
@@ -119,11 +139,21 @@ def cmd_solve(args) -> int:
                                   reject_k=reject_k)
         extra["sets"] = []
         for sid, s in per.items():
+            # the set's own pulses (not the tape's), and the azimuth sigma at the set's own mid time: s0 refers
+            # to the tape epoch, so its sigma grows with the set's distance from it (issue 18, small things)
+            s.n_pulses = int(np.count_nonzero((np.asarray(tape.kind) == "pulse") & (tape.set_id == sid)))
+            t_set = obs.t[obs.set_id == sid]
+            own_epoch = 0.5 * (float(t_set.min()) + float(t_set.max()))
             d = solution_document(s, tape.epoch)
-            keep = ("parameters", "sigma", "sigma_apriori", "rms_residual_us", "n_used", "identified", "rank",
-                    "warnings", "converged", "iterations", "rejected")
-            extra["sets"].append({"set": int(sid), **{k: d[k] for k in keep}})
-            summaries.append(batch.format_summary(s, f"set {sid}"))
+            keep = ("parameters", "sigma", "sigma_apriori", "rms_residual_us", "n_used", "n_pulses", "identified",
+                    "rank", "warnings", "converged", "iterations", "rejected", "covariance")
+            entry = {"set": int(sid), **{k: d[k] for k in keep}}
+            own_sigma = batch.azimuth_sigma_at(s, own_epoch)
+            if own_sigma is not None:
+                entry["own_epoch"] = {"t_s": own_epoch, "sigma_s_deg": own_sigma}
+            extra["sets"].append(entry)
+            summaries.append(batch.format_summary(s, f"set {sid}", own_epoch_s=own_epoch,
+                                                  pulses_of=f"pulses in set {sid}"))
     doc = solution_document(sol, tape.epoch, extra=extra)
     write_solution(args.out, doc)
     if args.aem:
@@ -137,8 +167,7 @@ def write_aem_over_tape(path, solution: dict, tape, step_s: float) -> None:
     """CCSDS AEM (SPIN) of ``solution`` every ``step_s`` seconds over the tape's span."""
     from spintrack.filters.io import ccsds as export
 
-    if not step_s > 0:
-        raise UsageError("--aem-step must be > 0")
+    aem_sampling(step_s, tape)
     span = float(tape.t.max()) if len(tape) else 0.0
     export.write_aem(path, solution, export.sample_times(0.0, span, step_s))
 

@@ -465,36 +465,124 @@ def solve_per_set(observations: Observations, params0: Mapping, free: Sequence[s
 
 
 # ------------------------------------------------------------------ summary
-def format_summary(sol: BatchSolution, title: str = "batch solution") -> str:
-    """Human summary: parameters with 1-sigma in arcsec (rates arcsec/s^n), RMS, stars, rejections."""
+AZIMUTH_TAYLOR = {"s0_deg": 0, "sdot_deg_s": 1, "sddot_deg_s2": 2, "sdddot_deg_s3": 3}
+
+
+def azimuth_sigma_at(sol: BatchSolution, t_s: float) -> float | None:
+    """1-sigma (deg) of the spin azimuth s(t_s) = s0 + sdot t + sddot t^2/2 + sdddot t^3/6: sqrt(J C J^T)
+    with J = ds(t_s)/d(free parameters) and C the solution's (scaled) covariance; None if s0 is not free or
+    a term it needs is undetermined."""
+    labels = list(sol.labels)
+    if "s0_deg" not in labels:
+        return None
+    J = np.zeros(len(labels))
+    for k, n in AZIMUTH_TAYLOR.items():
+        if k in labels:
+            J[labels.index(k)] = float(t_s) ** n / math.factorial(n)
+    idx = np.flatnonzero(J)
+    C = np.asarray(sol.covariance, dtype=float)[np.ix_(idx, idx)]
+    if not np.all(np.isfinite(C)):
+        return None
+    return float(math.sqrt(max(float(J[idx] @ C @ J[idx]), 0.0)))
+
+
+def axis_ra_dec_sigma(params: Mapping, labels: Sequence[str] = (), covariance=None):
+    """``(ra, dec, sigma_ra cos(dec), sigma_dec)`` in deg of the spin axis at the epoch, derived from
+    ``xi1_deg``, ``xi2_deg`` of ``params``; the sigmas propagated from their block of ``covariance``
+    (over ``labels``) by central differences (None where neither is in ``labels`` or undetermined)."""
+    from spintrack.models.frames import axis_to_ra_dec, spin_axis
+
+    p = {k: float(params[k]) for k in ("xi1_deg", "xi2_deg")}
+    labels = list(labels)
+
+    def ra_dec(x1, x2):
+        ra, dec = axis_to_ra_dec(spin_axis(x1, x2))
+        return np.array([float(ra), float(dec)])
+
+    ra, dec = ra_dec(p["xi1_deg"], p["xi2_deg"])
+    keys = [k for k in ("xi1_deg", "xi2_deg") if k in labels]
+    if not keys or covariance is None:
+        return float(ra), float(dec), None, None
+    h = 1e-6
+    J = np.zeros((2, len(keys)))
+    for j, k in enumerate(keys):
+        plus, minus = dict(p), dict(p)
+        plus[k] += h
+        minus[k] -= h
+        d = ra_dec(plus["xi1_deg"], plus["xi2_deg"]) - ra_dec(minus["xi1_deg"], minus["xi2_deg"])
+        d[0] = (d[0] + 180.0) % 360.0 - 180.0
+        J[:, j] = d / (2 * h)
+    idx = [labels.index(k) for k in keys]
+    C = np.array([[np.nan if v is None else v for v in row] for row in np.asarray(covariance, dtype=object)],
+                 dtype=float)[np.ix_(idx, idx)]
+    if not np.all(np.isfinite(C)):
+        return float(ra), float(dec), None, None
+    V = J @ C @ J.T
+    return (float(ra), float(dec), float(math.sqrt(max(V[0, 0], 0.0)) * math.cos(math.radians(dec))),
+            float(math.sqrt(max(V[1, 1], 0.0))))
+
+
+def unique_rows(rows) -> list:
+    """Tape rows in their order, each once (a spike gives a sun-time and an amplitude observation)."""
+    seen, out = set(), []
+    for r in rows:
+        r = int(r)
+        if r not in seen:
+            seen.add(r)
+            out.append(r)
+    return out
+
+
+def format_summary(sol: BatchSolution, title: str = "batch solution", own_epoch_s: float | None = None,
+                   pulses_of: str = "pulses") -> str:
+    """Human summary: parameters with 1-sigma in arcsec (rates arcsec/s^n), the spin axis's RA/Dec derived
+    from xi1, xi2, RMS, sources, rejections. ``own_epoch_s``: also print the 1-sigma of the azimuth at that
+    time (a data set's own mid time) beside the tape-epoch s0 sigma; ``pulses_of``: what the pulse count is
+    of (e.g. "pulses in set 3")."""
     lines = [f"{title}: model {sol.model}, frame {sol.frame}, {sol.iterations} iterations, "
              f"{'converged' if sol.converged else 'NOT converged'} ({sol.termination})"]
+    width = max([len(k) for k in sol.parameters] + [len(k) for k in sol.rms_by_kind] + [14])
+    rate = sol.parameters.get("sdot_deg_s", 636.9)
     for k, v in sol.parameters.items():
         if k in sol.free:
             s = sol.sigma.get(k)
             s_txt = "undetermined" if s is None else f"+- {s * 3600:.3f} arcsec" + _unit_suffix(k)
             if k in ("s0_deg", "psi0_deg", "phi0_deg") and s is not None and "sdot_deg_s" in sol.parameters:
-                s_txt += f" ({s / sol.parameters.get('sdot_deg_s', 636.9) * 1e6:.1f} us)"
-            lines.append(f"  {k:14s} {v:16.8f}  {s_txt}")
+                s_txt += f" ({s / rate * 1e6:.1f} us)"
+                own = azimuth_sigma_at(sol, own_epoch_s) if own_epoch_s is not None and k == "s0_deg" else None
+                if own is not None:
+                    s_txt += (f"; s(t) at the set's own epoch t = {own_epoch_s:.1f} s: +- {own * 3600:.3f} arcsec "
+                              f"({own / rate * 1e6:.1f} us)")
+            lines.append(f"  {k:{width}s} {v:16.8f}  {s_txt}")
         else:
-            lines.append(f"  {k:14s} {v:16.8f}  (fixed)")
+            lines.append(f"  {k:{width}s} {v:16.8f}  (fixed)")
+    if "xi1_deg" in sol.parameters and "xi2_deg" in sol.parameters:
+        ra, dec, s_ra, s_dec = axis_ra_dec_sigma(sol.parameters, sol.labels, sol.covariance)
+        ra_txt = "" if s_ra is None else f"+- {s_ra * 3600:.3f} arcsec (RA x cos dec); "
+        dec_txt = "" if s_dec is None else f"+- {s_dec * 3600:.3f} arcsec; "
+        lines.append(f"  {'ra_deg':{width}s} {ra:16.8f}  {ra_txt}derived from xi1, xi2 (spin axis at the epoch)")
+        lines.append(f"  {'dec_deg':{width}s} {dec:16.8f}  {dec_txt}derived from xi1, xi2")
     if sol.rms_by_kind:
         for name, e in sol.rms_by_kind.items():
             rms_txt = "-" if e["rms"] is None else f"{e['rms']:.4g}"
-            lines.append(f"  {name:16s} RMS {rms_txt} {e['unit']} (a priori {e['sigma']:.4g} {e['unit']}); "
+            lines.append(f"  {name:{width}s} RMS {rms_txt} {e['unit']} (a priori {e['sigma']:.4g} {e['unit']}); "
                          f"{e['n_used']} used of {e['n']}")
         lines.append(f"  variance factor {sol.variance_factor:.3f}; {sol.n_used} observations used")
     else:
         lines.append(f"  RMS residual {sol.rms_residual_us:.1f} us (a priori {sol.sigma_us:.1f} us, variance factor "
-                     f"{sol.variance_factor:.3f}); {sol.n_used} transits used of {sol.n_pulses} pulses")
+                     f"{sol.variance_factor:.3f}); {sol.n_used} transits used of {sol.n_pulses} {pulses_of}")
     stars = sorted({d["source"] for d in sol.identified})
     if sol.rms_by_kind:
         lines.append("  " + ", ".join(f"{d['source']}: {d['n']}" for d in sol.identified))
     else:
         lines.append(f"  sources used ({len(stars)}): {', '.join(stars)}")
-    lines.append(f"  rejected {'observations' if sol.rms_by_kind else 'transits'}: {len(sol.rejected_rows)}"
-                 + (f" (tape rows {', '.join(str(int(r)) for r in sol.rejected_rows[:12])}"
-                    + (" ..." if len(sol.rejected_rows) > 12 else "") + ")" if len(sol.rejected_rows) else ""))
+    rows = unique_rows(sol.rejected_rows)
+    n_rej = len(sol.rejected_rows)
+    what = "observations" if sol.rms_by_kind else "transits"
+    plural = "s" if len(rows) != 1 else ""
+    lines.append(f"  rejected {what}: {n_rej}" + (f" on {len(rows)} tape row{plural}" if len(rows) != n_rej else "")
+                 + (f" (tape row{plural} {', '.join(str(r) for r in rows[:12])}" + (" ..." if len(rows) > 12 else "")
+                    + ")" if rows else ""))
     for w in sol.warnings:
         lines.append(f"  WARNING: {w}")
     return "\n".join(lines)

@@ -21,9 +21,15 @@ from typing import Mapping
 
 import numpy as np
 
+from spintrack.filters.io.tape import isolated_rows
+
 # Measurement kinds (Observations.kind). The slit scanner's transits are kind 0;
 # Moore's Appendix IV observations are the others.
-KIND_SLIT, KIND_SUN_TIME, KIND_SUN_AMPLITUDE, KIND_EARTH_HORIZON, KIND_EARTH_TERMINATOR = 0, 1, 2, 3, 4
+KIND_SLIT = 0
+KIND_SUN_TIME = 1
+KIND_SUN_AMPLITUDE = 2
+KIND_EARTH_HORIZON = 3
+KIND_EARTH_TERMINATOR = 4
 KIND_NAMES = {KIND_SLIT: "slit transit", KIND_SUN_TIME: "sun time", KIND_SUN_AMPLITUDE: "sun amplitude",
               KIND_EARTH_HORIZON: "earth horizon", KIND_EARTH_TERMINATOR: "earth terminator"}
 TIME_KINDS = (KIND_SLIT, KIND_SUN_TIME, KIND_EARTH_HORIZON, KIND_EARTH_TERMINATOR)   # residuals in s
@@ -115,7 +121,9 @@ def observations_from_labels(tape, sources, slits, config=None, catalog=None, ro
     them: catalog stars and planets once per data set at the set's mid time,
     seen from the geostationary spacecraft at ``config.spacecraft`` (formats.md
     section 1). The Moon (an extended body seen at its trailing-edge egress)
-    and the Sun sensor's pulses are left out and counted in ``skipped``.
+    and the Sun sensor's pulses are left out and counted in ``skipped``, and so are
+    the rows isolated in time (:func:`~spintrack.filters.io.tape.isolated_rows`:
+    ``skipped["isolated in time"]``, not in ``n_pulses``; they take no part in a set's mid time).
     ``rotation`` (3, 3), if given, maps ICRF components into the output
     ``frame`` (e.g. :func:`spintrack.models.ephemeris.mean_of_date_rotation`).
     """
@@ -131,12 +139,15 @@ def observations_from_labels(tape, sources, slits, config=None, catalog=None, ro
         raise InputError("<labels>", None, f"labels have {len(sources)} sources / {slits.shape[0]} slits, tape {n} rows")
     lon = config.spacecraft.longitude_deg if config is not None else -47.0
     lat = config.spacecraft.latitude_deg if config is not None else 0.0
-    is_pulse = np.asarray(tape.kind) == "pulse"
+    isolated = isolated_rows(tape.set_id, tape.t)
+    is_pulse = (np.asarray(tape.kind) == "pulse") & ~isolated
     use = np.array([bool(s) and s not in skip for s in sources]) & (slits > 0) & is_pulse
     skipped = {}
     for s, ok, sl in zip(sources, use, slits):
         if not ok and s:
             skipped[s] = skipped.get(s, 0) + 1
+    if isolated.any():
+        skipped["isolated in time"] = int(isolated.sum())
     hips = sorted({int(s.split()[1]) for s, ok in zip(sources, use) if ok and s.startswith("HIP ")})
     if catalog is None and hips:
         limit = config.search.magnitude_limit if config is not None else 4.0
@@ -158,7 +169,7 @@ def observations_from_labels(tape, sources, slits, config=None, catalog=None, ro
     directions = np.zeros((idx.size, 3))
     set_col = tape.set_id[idx]
     for set_number in np.unique(set_col):
-        in_set = tape.set_id == set_number
+        in_set = (tape.set_id == set_number) & ~isolated
         mid = 0.5 * (float(tape.t[in_set].min()) + float(tape.t[in_set].max()))
         t_mid = time_from_utc(tape.epoch, np.array([mid]))
         pos, vel = eph.spacecraft_geostationary(t_mid, lon, lat)
@@ -189,7 +200,8 @@ def initial_azimuth(obs: Observations, params: Mapping, sdot_min_deg_s: float, s
                     optical_axis_offset_deg: float = 19.90, field_halfwidth_deg: float = 15.0) -> dict:
     """Starting ``s0_deg`` (tape epoch) and ``sdot_deg_s`` from labelled transits
     and an approximate axis: each transit puts the azimuth at its crossing
-    value (closed form, :meth:`SlitScanner.crossing_azimuths_deg`) modulo 360;
+    value (closed form,
+    :meth:`SlitScanner.crossing_azimuths_deg <spintrack.models.sensors.slit_scanner.SlitScanner.crossing_azimuths_deg>`) modulo 360;
     the rate maximising ``|sum exp(i (s_cross - sdot t))|`` over the
     configured bounds (a periodogram, resolution 1/50 of its peak width,
     then a parabola through the three best points) and the phase at that
