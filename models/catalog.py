@@ -418,7 +418,7 @@ def _write_cache(cache: Path, key: dict, depth_mag: float, raw: dict) -> None:
 
     buffer = io.BytesIO()
     np.savez(buffer, meta=np.array(json.dumps({"key": key, "depth_mag": depth_mag})), **raw)
-    with atomic_write(cache, mode="wb") as handle:
+    with atomic_write(cache, mode="wb", alone=True) as handle:
         handle.write(buffer.getvalue())
 
 

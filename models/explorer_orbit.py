@@ -23,7 +23,8 @@ import numpy as np
 
 EARTH_RADIUS_KM = 6378.0          # Moore's r0 (Appendix IV)
 GM_KM3_S2 = 398600.4418
-PERIGEE_KM, APOGEE_KM = 220.0, 1040.0
+PERIGEE_KM = 220.0
+APOGEE_KM = 1040.0
 INCLINATION_DEG = 28.8
 
 

@@ -62,7 +62,9 @@ from spintrack.models.explorer_orbit import EARTH_RADIUS_KM, Orbit, position_km
 from spintrack.models.sensors.earth_sensor import HORIZON, TERMINATOR, EarthSensor
 from spintrack.models.sensors.sun_sensor import SunSensor
 
-EVENT_SUN, EVENT_HORIZON, EVENT_TERMINATOR = "Sun", "Earth horizon", "Earth terminator"
+EVENT_SUN = "Sun"
+EVENT_HORIZON = "Earth horizon"
+EVENT_TERMINATOR = "Earth terminator"
 EVENT_OF_CHANNEL = {HORIZON: EVENT_HORIZON, TERMINATOR: EVENT_TERMINATOR}
 ATTITUDE_TERMS = ("nutation_deg", "nutation_phase_deg", "nutation_rate_deg_s",
                   "roll_deg", "roll_amplitude_deg", "roll_rate_deg_s", "roll_phase_deg")

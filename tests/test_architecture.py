@@ -89,10 +89,11 @@ def test_pyproject_lists_every_package_folder():
 
 
 def test_readme_names_every_dependency():
-    """README's list of what `make` installs names each dependency of pyproject.toml."""
+    """README's list of what `make` installs names each dependency of pyproject.toml, extras included
+    (``test`` for `make test`, ``docs`` for `make docs`)."""
     project = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]
-    names = [re.match(r"[A-Za-z0-9_.-]+", d).group(0) for d in
-             project["dependencies"] + project["optional-dependencies"]["test"]]
+    extras = [d for group in project["optional-dependencies"].values() for d in group]
+    names = [re.match(r"[A-Za-z0-9_.-]+", d).group(0) for d in project["dependencies"] + extras]
     readme = (ROOT / "README.md").read_text()
     assert [n for n in names if n not in readme] == []
 

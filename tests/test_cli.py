@@ -193,15 +193,41 @@ def test_bad_timing_bias_exit_2_with_line(tmp_path, capsys, entry, needle):
 def test_demo_runs_every_stage_and_checks_truth(tmp_path, capsys):
     assert main(["demo", "--out", str(tmp_path), "--seed", "7", "--sets", "2"]) == 0
     out = capsys.readouterr().out
-    for name in ("tape.csv", "truth.json", "tape.scat", "summary.md"):
+    for name in ("tape.csv", "truth.json", "tape.scat", "summary.md", "plots/report.md", "plots-filter/nis.png"):
         assert (tmp_path / name).exists(), name
     assert "identical: True" in out
-    if (ROOT / "filters" / "cmd_solve.py").exists():
-        doc = json.loads((tmp_path / "solution.json").read_text())
-        truth = json.loads((tmp_path / "truth.json").read_text())["parameters"]
-        # the batch estimate of the spin axis agrees with the truth within 5 sigma
-        for key in ("xi1_deg", "xi2_deg"):
-            assert abs(doc["parameters"][key] - truth[key]) < 5 * doc["sigma"][key], key
+    for name in ("read back", "identify", "solve", "track", "report", "report (filter)"):
+        assert f"\n{name}: PASS" in "\n" + out, (name, out)
+    assert "demo: 6 of 6 checks PASS" in out
+    doc = json.loads((tmp_path / "solution.json").read_text())
+    truth = json.loads((tmp_path / "truth.json").read_text())["parameters"]
+    # the verdict is the solution's: every free parameter within 4 sigma of the truth
+    for key, sig in doc["sigma"].items():
+        diff = doc["parameters"][key] - truth[key]
+        diff = (diff + 180.0) % 360.0 - 180.0 if key == "s0_deg" else diff
+        assert abs(diff) <= 4 * sig, key
+
+
+def test_demo_truth_check_fails_beyond_four_sigma(tmp_path):
+    """The demo's verdict: 3.9 sigma off passes, 4.1 fails; a filter's NIS outside its gated bounds fails."""
+    from types import SimpleNamespace
+
+    from spintrack.filters.cli.demo import _truth_check
+    from spintrack.filters.io.solution import minimal_document, write_solution
+
+    base = dict(xi1_deg=10.0, xi2_deg=-0.6, s0_deg=0.0, sdot_deg_s=636.9, gamma_deg=-11.1, sigma_deg=84.2,
+                epsilon_deg=0.4)
+    sim = SimpleNamespace(truth={"parameters": {**base, "s0_deg": 359.9}})
+    path = tmp_path / "s.json"
+    for z, ok in ((3.9, True), (4.1, False)):
+        doc = minimal_document("1968-09-25T02:55:26.000000Z", {**base, "xi1_deg": 10.0 + z * 0.01},
+                               sigma={"xi1_deg": 0.01, "s0_deg": 0.1}, free=["xi1_deg", "s0_deg"])
+        write_solution(path, doc)
+        assert _truth_check(path, sim)[1] is ok, z            # s0 0.0 vs 359.9: 1 sigma across the wrap
+    doc = minimal_document("1968-09-25T02:55:26.000000Z", base, sigma={"xi1_deg": 0.01}, free=["xi1_deg"])
+    doc["consistency"] = {"nis_mean": 1.2, "nis_gated_bounds95": [0.9, 1.1]}
+    write_solution(path, doc)
+    assert _truth_check(path, sim)[1] is False
 
 
 @pytest.mark.parametrize("argv,victim", [

@@ -196,6 +196,28 @@ def test_conflicts_match_truth_transits(day269, day269_ids):
     assert checked >= 1, ident.conflicts
 
 
+def test_summary_explains_the_conflicts(day269, day269_ids):
+    """``spintrack identify``'s summary says what a transit-time conflict is (issue 18, small things),
+    with the count left unlabelled and the closest pair taken from the conflicts themselves."""
+    import re
+
+    from spintrack.filters.cli.identify import summary_text
+
+    ident = day269_ids[0]
+    assert ident.conflicts
+    text = summary_text(ident, len(day269[2]))
+    assert f"{len(ident.conflicts)} transit-time conflicts" in text
+    m = re.search(r"two sources predicted to cross the slits less than one slit width apart in time, so a pulse "
+                  r"there could be either; (\d+) of (\d+) left unlabelled as ambiguous; closest (.+) / (.+), "
+                  r"(\d+) us apart in set (\d+)\)", text)
+    assert m, text
+    closest = min(ident.conflicts, key=lambda c: c["separation_us"])
+    assert int(m.group(1)) == sum(bool(c.get("unlabelled")) for c in ident.conflicts)
+    assert int(m.group(2)) == len(ident.conflicts)
+    assert [m.group(3), m.group(4)] == closest["sources"] and int(m.group(6)) == closest["set"]
+    assert abs(int(m.group(5)) - closest["separation_us"]) <= 0.5
+
+
 def test_bright_planet_in_field_day73():
     """Day 73: Venus crosses the field; its pulses are labelled Venus, never a star."""
     sc, sim, tape, cfg = _sim("ats3-day73", 7)

@@ -75,3 +75,40 @@ def test_bad_tape_exits_2_with_file_and_line(tmp_path, capsys):
     assert rc == 2, err
     assert f"{bad}:5" in err, err
     assert not (tmp_path / "o.json").exists()
+
+
+def test_probe_tape_is_refused_clearly(tmp_path, capsys):
+    """A probe tape (``simulate-nav --scenario probe``) given to ``navigate``: exit 2, the message names the
+    tape and says that navigate does not read probe tapes (it said 'no spin period' from the identification
+    before; issue 18, small things); no orbit file is written and the tape is unchanged."""
+    out = tmp_path / "probe"
+    assert main(["simulate-nav", "--scenario", "probe", "--table", "4-V", "--seed", "1", "--out", str(out),
+                 "--interval", "600", "--quiet"]) == 0
+    (tape,) = sorted(out.glob("probe-*.csv"))
+    truth = str(tape).replace(".csv", ".truth.json")
+    before = tape.read_bytes()
+    capsys.readouterr()
+    for extra in ([], ["--truth", truth]):
+        orbit = tmp_path / "orbit.json"
+        assert main(["navigate", str(tape), "--config", "ats3-scns", "--out", str(orbit), *extra]) == 2
+        err = capsys.readouterr().err
+        assert f"{tape}: a probe tape" in err and "does not read probe tapes" in err, err
+        assert "spin period" not in err
+        assert not orbit.exists() and tape.read_bytes() == before
+
+
+def test_orbit_files_round_trip_through_the_typed_reader(arc):
+    """issue 17: ``OrbitSolution.from_json(text).to_text()`` is the file ``navigate`` wrote, byte for byte,
+    and its state and covariance are the file's ``values`` and ``covariance`` in the six state names."""
+    from spintrack.filters.io.orbit_solution import STATE_NAMES, OrbitSolution
+
+    out = arc[0]
+    for name in ("orbit-stars.json", "orbit-truth.json"):
+        text = (out / name).read_text()
+        orbit = OrbitSolution.from_json(text, path=out / name)
+        assert orbit.to_text() == text, name
+        doc = json.loads(text)
+        idx = [doc["parameters"].index(k) for k in STATE_NAMES]
+        assert orbit.state_vector().tolist() == [doc["values"][i] for i in idx]
+        assert orbit.state_vector()[:3].tolist() == doc["state"]["r_km"]
+        assert np.array_equal(orbit.state_covariance(), np.array(doc["covariance"])[np.ix_(idx, idx)])

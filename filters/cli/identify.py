@@ -30,6 +30,17 @@ def format_ids(tape, ident) -> str:
     return "\n".join(lines) + "\n"
 
 
+def conflicts_text(conflicts) -> str:
+    """What the transit-time conflicts are (GENTIME's, docs/identify.md "Conflicts"), and how many were left
+    unlabelled."""
+    n_unl = sum(1 for c in conflicts if c.get("unlabelled"))
+    closest = min(conflicts, key=lambda c: c["separation_us"])
+    return (f"(a transit-time conflict: two sources predicted to cross the slits less than one slit width apart "
+            f"in time, so a pulse there could be either; {n_unl} of {len(conflicts)} left unlabelled as ambiguous; "
+            f"closest {closest['sources'][0]} / "
+            f"{closest['sources'][1]}, {closest['separation_us']:.0f} us apart in set {closest['set']})")
+
+
 def summary_text(ident, n_rows: int) -> str:
     period = f"{ident.period_s:.7f} s" if ident.period_s else "not found"
     stars = ident.stars()
@@ -38,6 +49,11 @@ def summary_text(ident, n_rows: int) -> str:
     out = [f"identify: {ident.status}{reason}",
            f"  period {period}; {len(stars)} stars found" + (f", also {', '.join(others)}" if others else ""),
            f"  {ident.n_labelled()} of {n_rows} rows labelled; {len(ident.conflicts)} transit-time conflicts"]
+    if ident.conflicts:
+        out.append("  " + conflicts_text(ident.conflicts))
+    if getattr(ident, "isolated", None):
+        rows = ", ".join(str(r + 1) for r in ident.isolated[:5]) + (", ..." if len(ident.isolated) > 5 else "")
+        out.append(f"  {len(ident.isolated)} row(s) isolated in time left out, unlabelled (data row {rows})")
     for rep in ident.sets:
         extra = ""
         if "sources" in rep:

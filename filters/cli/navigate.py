@@ -46,7 +46,7 @@ from __future__ import annotations
 import json
 import sys
 
-from spintrack.filters.cli.common import EXIT_OK, UsageError
+from spintrack.filters.cli.common import EXIT_OK, UsageError, output_folder
 
 ORBIT_FORMAT = "spintrack-orbit/1"
 
@@ -91,7 +91,7 @@ def register(subparsers) -> None:
                         "(docs/probe-navigation.md)")
     p.add_argument("--table", choices=("4-IV", "4-V"), default="4-IV", help="probe geometry (with --scenario probe)")
     p.add_argument("--quiet", action="store_true")
-    p.set_defaults(func=cmd_simulate_nav)
+    p.set_defaults(func=cmd_simulate_nav, paths=((), ("out",)), out_dirs=("out",))
 
 
 def _read_json(path):
@@ -213,7 +213,6 @@ def star_pulses(sim, scenario, rng, noise_rate_hz=20.0, sigma_us=30.0, moon_blan
 def cmd_simulate_nav(args) -> int:
     if getattr(args, "scenario", "moon") == "probe":
         return cmd_simulate_probe(args)
-    from pathlib import Path
 
     import numpy as np
 
@@ -234,8 +233,7 @@ def cmd_simulate_nav(args) -> int:
     sim = simulate_moon_navigation(scenario, args.seed)
     stars = star_pulses(sim, scenario, np.random.default_rng([args.seed, 1]), noise_rate_hz=args.noise_rate) \
         if args.stars else {}
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_folder(args, "out")      # the call's staging folder: DIR gets every file when the call succeeds
     outputs = []
     n_star = 0
     for date, epoch in sim.tape_epoch.items():
@@ -283,7 +281,7 @@ def cmd_simulate_nav(args) -> int:
         write_text(path, text)
     if not args.quiet:
         extra = f", {n_star} star pulses" if args.stars else ""
-        print(f"simulate-nav: {len(sim)} Moon egress transits{extra} on {len(sim.tape_epoch)} days -> {out}/",
+        print(f"simulate-nav: {len(sim)} Moon egress transits{extra} on {len(sim.tape_epoch)} days -> {args.out}/",
               file=sys.stderr)
     return ok
 
@@ -363,6 +361,21 @@ def _moon_rows_from_tape(path, tape, config):
     return rows, info
 
 
+PROBE_SCENARIO = "probe-navigation-1968"
+
+
+def refuse_probe_tape(path, tape) -> None:
+    """A probe tape (``simulate-nav --scenario probe``: its pulses are the ejected probe's, there is no
+    Moon on it) is not read by ``navigate``: say so (exit 2) instead of failing later on identification."""
+    from spintrack.models.errors import InputError
+
+    if tape.metadata.get("scenario") == PROBE_SCENARIO:
+        raise InputError(path, None, f"a probe tape (scenario {PROBE_SCENARIO}, from simulate-nav --scenario "
+                                     f"probe): navigate reads Moon-egress tapes only and does not read probe tapes; "
+                                     f"the ejected probe's orbit is solved from the library "
+                                     f"(spintrack.filters.navigation.probe_experiment, docs/probe-navigation.md)")
+
+
 def cmd_navigate(args) -> int:
     import numpy as np
 
@@ -379,11 +392,21 @@ def cmd_navigate(args) -> int:
 
     if args.truth is not None and len(args.truth) != len(args.tapes):
         raise UsageError(f"--truth: {len(args.truth)} files for {len(args.tapes)} tapes (one per tape)")
+    start = None
+    if args.start:            # checked before the tapes are read and identified
+        try:
+            start = np.array([float(v) for v in args.start.split(",")])
+        except ValueError:
+            raise UsageError("--start needs six numbers x,y,z,vx,vy,vz") from None
+        if start.size != 6 or not np.all(np.isfinite(start)):
+            raise UsageError("--start needs six finite numbers x,y,z,vx,vy,vz")
     config = load_config(args.config)
     sensor = SlitScanner(slit_width_arcmin=config.sensor.slit_width_arcmin,
                          field_halfwidth_deg=config.sensor.field_halfwidth_deg,
                          optical_axis_offset_deg=config.sensor.optical_axis_offset_deg)
     tapes = [read_tape(p) for p in args.tapes]
+    for path, tape in zip(args.tapes, tapes):
+        refuse_probe_tape(path, tape)
     epoch_iso = args.epoch or (tapes[0].epoch[:10] + "T00:00:00Z")
     try:
         epoch = time_from_utc(epoch_iso)
@@ -415,20 +438,14 @@ def cmd_navigate(args) -> int:
                             cols["set"], args.sigma_us)
     if np.min(obs.tau_s) < 0:
         raise UsageError(f"--epoch {epoch_iso} is after the first transit")
-    if args.start:
-        try:
-            start = np.array([float(v) for v in args.start.split(",")])
-        except ValueError:
-            raise UsageError("--start needs six numbers x,y,z,vx,vy,vz") from None
-        if start.size != 6:
-            raise UsageError("--start needs six numbers x,y,z,vx,vy,vz")
-    else:
+    if start is None:
         start = geostationary_state(epoch, config.spacecraft.longitude_deg)
     sol = N.solve_orbit(obs, start, epoch, estimate_corrections=args.corrections,
                         correction_apriori_us=args.correction_apriori_us, arc_extension=args.arc_extension)
     source = "truth" if args.truth is not None else None
     extra = {"labels_from": source or "identification", "attitude_from": source or "stars (batch per set)",
-             "tapes": list(args.tapes), "a_priori_state": start.tolist()}
+             "tapes": list(args.tapes), "a_priori_state": start.tolist(),
+             "arc_tdb_s": [0.0, float(np.max(obs.tau_s))]}
     if args.truth is None:
         extra["per_tape"] = per_tape
     doc = orbit_document(sol, epoch_iso, extra=extra)
@@ -475,6 +492,8 @@ def orbit_document(sol, epoch_iso, extra=None) -> dict:
         "converged": bool(sol.converged),
         "reason": sol.reason,
         "force_model": "EGM96 4x4, DE421 Sun and Moon, cannonball SRP A/m 0.01 m^2/kg with conical shadow",
+        # the same model as settings (solve_orbit's defaults): spintrack export rebuilds it to sample the OEM
+        "force": {"degree": 4, "order": 4, "sun": True, "moon": True, "area_to_mass_m2_kg": 0.01, "reflectivity": 1.3},
     }
     if sol.probe_direction_deg is not None:
         doc["probe_ejection_deg"] = {"ra": sol.probe_direction_deg[0], "dec": sol.probe_direction_deg[1]}
@@ -495,7 +514,6 @@ def cmd_simulate_probe(args) -> int:
     """
     import json
     import sys
-    from pathlib import Path
 
     import numpy as np
 
@@ -509,8 +527,7 @@ def cmd_simulate_probe(args) -> int:
     table = getattr(args, "table", "4-IV") or "4-IV"
     sc = table_4_v_scenario(**common) if table == "4-V" else table_4_iv_scenario(**common)
     sim = simulate_probe_navigation(sc, int(args.seed))
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    out = output_folder(args, "out")
     order = np.argsort(sim.t, kind="stable")
     date = sim.ejection_utc[:10]
     tape = Tape(epoch=sim.ejection_utc, metadata={"format": TAPE_FORMAT, "epoch": sim.ejection_utc,
@@ -531,5 +548,5 @@ def cmd_simulate_probe(args) -> int:
     write_text(out / f"probe-{date}.truth.json", json.dumps(truth, indent=1) + "\n")
     if not getattr(args, "quiet", False):
         print(f"simulate-nav --scenario probe: {len(sim)} probe transits (Table {table} geometry, {sigma:g} us) "
-              f"-> {out}/", file=sys.stderr)
+              f"-> {args.out}/", file=sys.stderr)
     return 0

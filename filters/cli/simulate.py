@@ -34,14 +34,23 @@ def _simulate(scenario_name, seed, sets=None, noise_rate=None, progress_label=No
         from spintrack.models.simulator_explorer import simulate_explorer as simulate_fn
     else:
         simulate_fn = simulate
+    from spintrack.filters.io.ranges import EXPLORER_SCENARIO_RANGES, SCENARIO_RANGES
+
+    ranges = EXPLORER_SCENARIO_RANGES if _is_explorer(scenario) else SCENARIO_RANGES
     changes = {}
     if sets is not None:
         if sets <= 0:
             raise UsageError("--sets must be positive")
+        if not ranges["scenario", "n_sets"].contains(sets):   # the scenario file's own range (issue 16, item 1)
+            raise UsageError(f"--sets {sets} is outside the valid range {ranges['scenario', 'n_sets'].text()} "
+                             f"of [scenario] n_sets")
         changes["n_sets"] = sets
     if noise_rate is not None:
         if not noise_rate >= 0:
             raise UsageError("--noise-rate must be >= 0")
+        if not ranges["scenario", "noise_rate_hz"].contains(noise_rate):
+            raise UsageError(f"--noise-rate {noise_rate:g} is outside the valid range "
+                             f"{ranges['scenario', 'noise_rate_hz'].text()} of [scenario] noise_rate_hz")
         changes["noise_rate_hz"] = noise_rate
     if changes:
         scenario = dataclasses.replace(scenario, **changes)

@@ -48,7 +48,9 @@ DIRECT_WINDOW_S = 14400.0       # rotations for the direct solution: the first 4
 DIRECT_MAX_ROTATIONS = 40
 MAX_ALTERNATIVES = 3            # rival axes of the direct solution tried by a base least-squares fit
 MAX_CLASSIFICATION_PASSES = 6
-ROBUST_K, ROBUST_PASSES = 3.0, 6   # rejection in the classification passes
+# rejection in the classification passes
+ROBUST_K = 3.0
+ROBUST_PASSES = 6
 # Convergence: steps below 1e-3 sigma. The terminator residual (a maximum over a 64-point circle refined
 # by a parabola) is only piecewise smooth at the ~1 us level, 2e-4 of a 5 ms edge sigma; batch's 1e-8
 # sigma (made for ATS-III's smooth slit residuals) is not reachable.

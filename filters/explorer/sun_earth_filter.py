@@ -2,7 +2,7 @@
 
 The Kalman machinery is the slit filter's (:mod:`spintrack.filters.scanner.filter`): the
 scalar Joseph update :func:`spintrack.filters.estimation.kalman.joseph_update`, filterpy's
-:class:`MerweScaledSigmaPoints` and :func:`unscented_transform` for the UKF,
+:class:`filterpy.kalman.MerweScaledSigmaPoints` and :func:`filterpy.kalman.unscented_transform` for the UKF,
 a Rauch-Tung-Striebel smoother of the same form as
 :func:`spintrack.filters.scanner.results.rts_smooth` (that one hard-codes the slit layout's
 transition, so the same recursion is written here over this layout's
@@ -162,8 +162,8 @@ class SunEarthFilter:
 
     def decide_channel(self, rows: SunEarthRows, i: int) -> int:
         """Horizon or terminator for an undecided earth edge at the prior (as
-        :meth:`EarthSensor.classify_edges`): a horizon only if the limb point the
-        field touches is lit; the channel with the smaller |time residual| wins."""
+        :meth:`EarthSensor.classify_edges <spintrack.models.sensors.earth_sensor.EarthSensor.classify_edges>`):
+        a horizon only if the limb point the field touches is lit; the channel with the smaller |time residual| wins."""
         q = full_vector(self.layout, self.x, self.fixed)
         args = self._row_args(rows, i)
         r = np.array([float(row_kernels(KIND_EARTH, ch, self.layout.free, self.model)[0](self.x, q, *args)[0])

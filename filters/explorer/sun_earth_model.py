@@ -50,8 +50,8 @@ Measurements (Moore, Appendix IV "Examination"; each row one scalar):
   here with the field radius, ``cos(rho + alpha)``; 1 terminator). A row with
   channel ``-1`` is decided at the prior
   (:meth:`spintrack.filters.explorer.sun_earth_filter.SunEarthFilter.decide_channel`) as
-  :meth:`EarthSensor.classify_edges` does ("the method is capable of
-  deciding which and using the datum appropriately").
+  :meth:`EarthSensor.classify_edges <spintrack.models.sensors.earth_sensor.EarthSensor.classify_edges>` does
+  ("the method is capable of deciding which and using the datum appropriately").
 
 The residual of every kind is one jitted jax function of the full parameter
 vector (:data:`ALL_PARAMS`, epoch-referred inside so that roll, nutation
@@ -103,7 +103,9 @@ def measurement_model(fixed: Mapping):
     return FlatExplorerSpin if all(float(fixed.get(k, 0.0)) == 0.0 for k in NUTATION_ROLL) else ExplorerSpin
 
 
-KIND_SUN, KIND_AMPLITUDE, KIND_EARTH = 0, 1, 2
+KIND_SUN = 0
+KIND_AMPLITUDE = 1
+KIND_EARTH = 2
 KIND_NAMES = ("sun", "amplitude", "earth")
 ALL_PARAMS = tuple(ExplorerSpin.parameters) + ("sun_gain", "sun_gain_drift_per_day", "sun_cal_exponent",
                                                "earth_field_radius_deg")

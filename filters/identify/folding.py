@@ -68,6 +68,8 @@ def detect_peaks(t, width, t_ref, period, sigma_s, n_scans, false_peaks=0.02):
     order = np.argsort(phase)
     ph = phase[order]
     hw = max(3.0 * sigma_s, 60e-6)
+    if not 4 * hw < period:
+        return [], 0           # the window covers the fold (a drift over a huge span): no peak can stand out
     counts = _circular_window_counts(ph, period, hw)
     # background: pulses per window width on the fold (all pulses: an upper bound)
     cells = period / (2 * hw)

@@ -121,7 +121,8 @@ def refine_set_attitude(sd: SetData, directions, geometry: Geometry, sigma_us=No
 
 def predict_set_transits(params, directions, geometry: Geometry, t_start, t_end, sources=None):
     """GENTIME: every transit of the given sources (rows of ``directions``)
-    across the three slits in [t_start, t_end] (:meth:`SlitScanner.predict_transits`)."""
+    across the three slits in [t_start, t_end]
+    (:meth:`SlitScanner.predict_transits <spintrack.models.sensors.slit_scanner.SlitScanner.predict_transits>`)."""
     sources = np.arange(len(directions)) if sources is None else np.asarray(sources)
     if sources.size == 0:
         return {"t": np.zeros(0), "source": np.zeros(0, int), "slit": np.zeros(0, int), "width_s": np.zeros(0)}

@@ -14,12 +14,14 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from spintrack.filters.identify.attitude_fit import params_from_set_frame
-from spintrack.filters.identify.geometry import Geometry
+from spintrack.filters.identify.geometry import Geometry, spacing_table
 from spintrack.filters.identify.labelling import label_set
 from spintrack.filters.identify.likelihood import label_set_likelihood, observer_velocity_km_s
 from spintrack.filters.identify.link import SetData, analyse_set, identify_set, identify_set_with_axis
 from spintrack.filters.identify.period import estimate_period
 from spintrack.filters.identify.pool import bright_catalog, build_pool, pair_table
+from spintrack.models.errors import InputError
+from spintrack.filters.io.tape import isolated_rows
 from spintrack.models.frames import axis_to_ra_dec
 
 MAXWD_S = 1000e-6          # maximum width of a star pulse (Table 3-II)
@@ -43,6 +45,7 @@ class Identification:
     conflicts: list = field(default_factory=list)
     status: str = "not identified"
     reason: str = ""
+    isolated: list = field(default_factory=list)   # rows isolated in time (left out, unlabelled)
 
     @property
     def identified(self) -> bool:
@@ -81,12 +84,28 @@ def identify_tape(tape, config, per_set=False, refine=True) -> Identification:
     (batch refinement, GENTIME, posterior gate); otherwise, or if its
     refinement fails, by the fold windows of
     :func:`~spintrack.filters.identify.labelling.label_set`.
+
+    Rows isolated in time, far from the rest of their data set
+    (:func:`~spintrack.filters.io.tape.isolated_rows`), are outliers: left
+    out of every step, unlabelled, and listed in ``Identification.isolated``.
     """
     n_rows = len(tape)
     source = [None] * n_rows
     slit = np.zeros(n_rows, dtype=np.int64)
     geometry = Geometry.from_config(config)
-    sets = _data_sets(tape)
+    if not spacing_table(geometry)[2].any():
+        # each key is inside its range (spintrack.filters.io.ranges), but not the combination
+        raise InputError(config.path, None, "[sensor] sigma_deg, gamma_deg, epsilon_deg, optical_axis_offset_deg and "
+                                            "field_halfwidth_deg put no co-latitude between 35 and 88 deg in the field "
+                                            "of all three slits at once: no star can be identified")
+    isolated = isolated_rows(tape.set_id, tape.t)
+    ident = _identify_sets(tape, config, per_set, refine, geometry, _data_sets(tape, ~isolated), source, slit)
+    ident.isolated = np.flatnonzero(isolated).tolist()
+    return ident
+
+
+def _identify_sets(tape, config, per_set, refine, geometry, sets, source, slit) -> Identification:
+    """:func:`identify_tape` on the data sets ``sets`` (:func:`_data_sets`)."""
     if not sets:
         return _not_identified(source, slit, "the tape holds no star-scanner pulses")
     s = config.search
@@ -123,9 +142,10 @@ def _not_identified(source, slit, why):
     return Identification(source, slit, None, {}, [], [], f"not identified: {why}", why)
 
 
-def _data_sets(tape):
-    """The star-scanner pulses of each data set (pulses wider than MAXWD kept, outside ``star_mask``)."""
-    is_pulse = np.asarray(tape.kind) == "pulse"
+def _data_sets(tape, keep=True):
+    """The star-scanner pulses of each data set (pulses wider than MAXWD kept, outside ``star_mask``), of the
+    rows ``keep`` (a mask: the rows isolated in time left out)."""
+    is_pulse = (np.asarray(tape.kind) == "pulse") & keep
     set_ids = np.asarray(tape.set_id)
     t_all = np.asarray(tape.t, dtype=float)
     w_all = np.asarray(tape.width, dtype=float)

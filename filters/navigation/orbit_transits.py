@@ -87,7 +87,8 @@ def simulate_star_transits(sim, seed: int, sigma_us: float = 30.0, magnitude_lim
     Each set spans its Moon transits (+- a quarter spin period) with the set's true attitude;
     stars of the Hipparcos catalogue (``magnitude_limit`` in V) near the scanner's field, the
     catalogue direction at the date aberrated by ``v_E + v`` of the true orbit
-    (:func:`apparent_star_direction`), transits from :meth:`SlitScanner.predict_transits`, refined by
+    (:func:`apparent_star_direction`), transits from
+    :meth:`SlitScanner.predict_transits <spintrack.models.sensors.slit_scanner.SlitScanner.predict_transits>`, refined by
     Newton on ``n_j(t) . S(tau) = 0`` with ``S`` at each transit's own time (so that the filter's
     measurement model holds to < 1e-12 s); detected with the simulator's
     :class:`spintrack.models.simulator.DetectionModel` and blanked within ``moon_blank_halfwidth_deg`` of the

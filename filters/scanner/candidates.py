@@ -1,7 +1,7 @@
 """Candidate transits of a data set's pulses (the tracking engine).
 
 :func:`predict_candidates` predicts every visible (source, slit) transit over a window from one state: the
-closed-form crossing azimuths of the fixed axis (:meth:`SlitScanner.crossing_azimuths_deg`) plus whole
+closed-form crossing azimuths of the fixed axis (:meth:`SlitScanner.crossing_azimuths_deg <spintrack.models.sensors.slit_scanner.SlitScanner.crossing_azimuths_deg>`) plus whole
 revolutions, timed by inverting the cubic azimuth. :func:`set_candidates` gives each pulse of a set its
 :data:`K_CANDIDATES` nearest predicted transits (``searchsorted``), those within :data:`NEAR_S` valid, with their
 directions, slits, detection priors and (source, slit) groups: the table

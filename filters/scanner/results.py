@@ -64,6 +64,7 @@ class TrackResult:
     smoothed_covariance: np.ndarray | None = None
     smoothed: dict | None = None
     filter: Filter | None = None
+    n_isolated: int = 0                  # rows isolated in time, left out (Tracker.isolated)
 
     def sigma(self, smoothed=False) -> dict:
         P = self.smoothed_covariance if smoothed else self.covariance
@@ -92,14 +93,15 @@ def result_of(tracker, smooth: bool = False) -> TrackResult:
     segment that did not diverge, with the RTS smoothed estimate at the first update if ``smooth``."""
     good = [s for s in tracker.segments if not s.diverged]
     if not good:
-        raise RuntimeError("tracking never acquired: " + "; ".join(
-            f"{e['event']} at t={e['t']:.2f}: {e.get('reason', '')}" for e in tracker.events))
+        why = "; ".join(f"{e['event']} at t={e['t']:.2f}: {e.get('reason', '')}" for e in tracker.events)
+        raise RuntimeError("tracking never acquired: " + (why or ("no pulses" if tracker.n_pulses == 0 else
+                                                                  "no data set was tracked")))
     f = good[-1].filter
     params, cov = epoch_estimate(tracker.layout, f.state)
     res = TrackResult(layout=tracker.layout, kind=f.settings.kind, parameters=params, covariance=cov,
                       updates=f.updates, history=LazyHistory(f), events=tracker.events, n_pulses=tracker.n_pulses,
                       n_rows=tracker.n_rows, n_noise=tracker.n_noise, n_refresh=f.n_refresh, fixed=f.state.fixed,
-                      filter=f)
+                      filter=f, n_isolated=tracker.n_isolated)
     if smooth and len(f.history["t"]) > 1:
         sm = rts_smooth(tracker.layout, f.history, f.settings.process)
         k = 1   # the first update (index 0 is the initial prior)

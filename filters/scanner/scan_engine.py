@@ -120,7 +120,7 @@ class ScanTracker:
         self._rows, self._set = [], None
         if not rows:
             return
-        self._load(rows, set_id)
+        self._load(rows, set_id, count=True)
         tr = self.tr
         t = self.t
         pos, n = 0, t.size
@@ -134,9 +134,13 @@ class ScanTracker:
             cut = self.track(pos, n)
             pos = n if cut is None else cut + 1
 
-    def _load(self, rows: list, set_id: int) -> None:
-        """The set's buffered rows as the arrays :meth:`track` and :meth:`acquire` read."""
+    def _load(self, rows: list, set_id: int, count: bool = False) -> None:
+        """The set's buffered rows as the arrays :meth:`track` and :meth:`acquire` read, without the rows isolated in
+        time (``count``: the set has ended, they are counted, :meth:`Tracker.isolated`)."""
         t, kind, width, row = (np.array(c) for c in zip(*rows))
+        far = self.tr.isolated(set_id, t.astype(float), kind, row, count)   # outliers: left out
+        if far.any():
+            t, kind, width, row = t[~far], kind[~far], width[~far], row[~far]
         self.t, self.kind, self.width, self.row = t.astype(float), kind, width.astype(float), row.astype(np.int64)
         self.is_pulse = kind == "pulse"
         self.set_id = int(set_id)

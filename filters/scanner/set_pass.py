@@ -160,8 +160,8 @@ class SetPass:
         """The best gated candidate of every pulse under the priors ``(xp, Pp)`` (per pulse): window, gate,
         score (with the width log-likelihood ratio ``wl``, per valid pair), transits used before
         (``first_win[cid] < limit``; ``first_win=None``: none), the clutter likelihood-ratio test with the
-        clutter counts ``ncl_before`` and the rarely-detected-source posterior test (:meth:`Filter._associate`). Returns ``(valid, kb,
-        cid, score, y, S, nis_limit)``. With ``prev`` (an earlier call's return) only the pulses from ``start``
+        clutter counts ``ncl_before`` and the rarely-detected-source posterior test (docs/sequential.md,
+        section 3). Returns ``(valid, kb, cid, score, y, S, nis_limit)``. With ``prev`` (an earlier call's return) only the pulses from ``start``
         on are decided, the earlier ones copied from ``prev``: the caller guarantees that their inputs (prior,
         clutter count, width ratio, linearisation) are those of that call."""
         f, c = self.f, self.c
@@ -221,8 +221,8 @@ class SetPass:
         return out
 
     def width_ratio(self, limit, W, first_clutter, start=0, prev=None):
-        """``log f_source(w) - log f_clutter(w)`` (:meth:`Filter.width_log_ratio`) of every pulse's
-        candidates (per valid pair), with the source models from the associations before pulse ``limit`` and
+        """``log f_source(w) - log f_clutter(w)`` (the width test, docs/sequential.md section 3) of every
+        pulse's candidates (per valid pair), with the source models from the associations before pulse ``limit`` and
         the clutter model from the pulses before it whose first association found nothing (``first_clutter``),
         each on top of the filter's models from earlier sets; zeros without the width test. With ``prev`` (an
         earlier return) the pairs of the pulses before ``start`` are copied from it (the caller guarantees

@@ -15,6 +15,7 @@ from typing import Callable, Sequence
 import numpy as np
 
 from spintrack.filters.estimation import batch, observations
+from spintrack.filters.io.tape import isolated_rows
 from spintrack.filters.scanner.filter import Filter
 from spintrack.filters.scanner.sky import Sky
 from spintrack.filters.scanner.state import FilterSettings, Layout, state_from_epoch
@@ -106,6 +107,7 @@ class Tracker:
         self.events: list[dict] = []
         self.first_t: dict = {}
         self.n_rows = self.n_pulses = self.n_sun = 0
+        self.n_isolated = 0                 # rows isolated in time, left out (:meth:`isolated`)
         W = settings.divergence_window
         self.nis_hi = float(chi2.ppf(1.0 - settings.divergence_probability / 2, W)) / W
         self.nis_lo = float(chi2.ppf(settings.divergence_probability / 2, W)) / W
@@ -122,6 +124,23 @@ class Tracker:
         self.events.append(e)
         if self.on_event is not None:
             self.on_event(e)
+
+    def isolated(self, set_id: int, t: np.ndarray, kind: np.ndarray, row: np.ndarray, count: bool) -> np.ndarray:
+        """The rows of a data set (times ``t``) isolated in time, far from the rest of it
+        (:func:`~spintrack.filters.io.tape.isolated_rows`): outliers, not data. With ``count`` (the set has ended)
+        they are taken off the row counts, counted in ``n_isolated`` and recorded as an ``outlier`` event."""
+        far = isolated_rows(np.zeros(t.size, dtype=np.int64), t)
+        if count and far.any():
+            k = kind[far]
+            self.n_rows -= int(far.sum())
+            self.n_pulses -= int(np.count_nonzero(k == "pulse"))
+            self.n_sun -= int(np.count_nonzero(k == "sun"))
+            self.n_isolated += int(far.sum())
+            self.first_t[set_id] = float(t[~far][0])
+            self._event(event="outlier", t=float(t[far][0]), set=int(set_id),
+                        reason=f"{int(far.sum())} row(s) of set {set_id} isolated in time left out (data row "
+                               f"{', '.join(str(int(r) + 1) for r in row[far][:5])})")
+        return far
 
     @property
     def n_noise(self) -> int:

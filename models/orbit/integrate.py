@@ -51,6 +51,7 @@ __all__ = [
     "interpolate_state",
     "interpolate_stm",
     "final_state",
+    "sample_with_stm",
 ]
 
 GEO_STEP_S = 300.0
@@ -193,3 +194,32 @@ def interpolate_stm(traj, t_s):
     h01 = -2 * s**3 + 3 * s**2
     h11 = s**3 - s**2
     return h00 * p0 + h * h10 * d0 + h01 * p1 + h * h11 * d1
+
+
+def sample_with_stm(accel, x0, start_s, step_s, n_samples, max_step_s=GEO_STEP_S):
+    """States ``(n, 6)`` and transition matrices ``Phi(t_k, 0)`` ``(n, 6, 6)`` at ``t_k = start_s + k step_s``.
+
+    ``x0`` is the state at t = 0.  Every sample is an integrator node (no dense output): the
+    integrator step is ``step_s / m`` with the smallest m that keeps it <= ``max_step_s``, and an
+    arc that starts away from t = 0 is first reached in steps of at most ``max_step_s`` (backwards
+    for a negative start); then ``Phi(t_k, 0) = Phi(t_k, start) Phi(start, 0)``.
+    """
+    import math
+
+    import numpy as np
+
+    if not step_s > 0 or n_samples < 1:
+        raise ValueError("sample_with_stm: step must be > 0 and at least one sample")
+    x = jnp.asarray(x0, dtype=jnp.float64)
+    phi0 = np.eye(6)
+    if start_s != 0.0:
+        n1 = max(1, math.ceil(abs(start_s) / max_step_s))
+        leg = propagate_orbit(accel, 0.0, x, start_s / n1, n1, with_stm=True)
+        x, phi0 = leg.state[-1], np.asarray(leg.stm[-1])
+    if n_samples == 1:
+        return np.asarray(x)[None, :], phi0[None]
+    m = max(1, math.ceil(step_s / max_step_s - 1e-12))
+    traj = propagate_orbit(accel, float(start_s), x, step_s / m, (n_samples - 1) * m, with_stm=True)
+    states = np.asarray(traj.state)[::m]
+    stm = np.einsum("nij,jk->nik", np.asarray(traj.stm)[::m], phi0)
+    return states, stm

@@ -50,7 +50,8 @@ from spintrack.models.explorer_orbit import EARTH_RADIUS_KM
 from spintrack.models.jaxconfig import jax, jnp
 from spintrack.models.sensors.base import bucket_size, pad_rows, solve_events
 
-HORIZON, TERMINATOR = 0, 1
+HORIZON = 0
+TERMINATOR = 1
 N_CIRCLE = 64
 MISS_SLOPE = 10.0
 EARTH_DEFAULTS = {"earth_field_radius_deg": 5.0}
