@@ -14,6 +14,8 @@ import math
 import re
 from pathlib import Path
 
+import pytest
+
 PAGE = Path(__file__).resolve().parents[1] / "docs" / "api.md"
 FENCE = re.compile(r"^```python\n(.*?)^```\n\s*^```output([^\n]*)\n(.*?)^```\n", re.S | re.M)
 NUMBER = re.compile(r"[-+]?(?:\d+\.\d*|\.\d+|\d+)(?:[eE][-+]?\d+)?")
@@ -78,8 +80,61 @@ def test_mismatch_rules():
     assert mismatch("x 1\ny 2\n", "x 1\n", 1e-6)                         # line count
 
 
+@pytest.mark.parametrize("page", ["model.md", "explorer11.md", "probe-navigation.md"])
+def test_other_pages_python_runs_as_printed(page, tmp_path):
+    """The ```python blocks (with their ```output) of the other pages; their console blocks run in
+    tests/test_docs_transcripts.py."""
+    text = (PAGE.parent / page).read_text(encoding="utf-8")
+    assert page_blocks(text)
+    assert run_page(text, tmp_path) == []
+
+
 def test_api_page_runs_as_printed(tmp_path):
     text = PAGE.read_text(encoding="utf-8")
     assert len(page_blocks(text)) >= 10
     assert run_page(text, tmp_path) == []
     assert (tmp_path / "solution.json").is_file() and (tmp_path / "attitude.aem").is_file()
+
+
+SKETCH = re.compile(r"^```python sketch\n(.*?)^```\n", re.S | re.M)
+
+
+def sketch_problems(code: str) -> list:
+    """Names in an API sketch (```python sketch: signatures on undefined inputs, not run) that do not
+    exist: its imports must import, and every ``MODULE.name`` used on an imported module must be there."""
+    import importlib
+
+    problems, modules = [], {}
+    for line in code.splitlines():
+        m = re.match(r"\s*from ([\w.]+) import (.+?)(?:\s+#.*)?$", line)
+        if not m:
+            continue
+        module = importlib.import_module(m.group(1))
+        for item in m.group(2).split(","):
+            name, _, alias = item.strip().partition(" as ")
+            obj = getattr(module, name, None)
+            if obj is None:
+                try:
+                    obj = importlib.import_module(f"{m.group(1)}.{name}")
+                except ImportError:
+                    problems.append(f"{m.group(1)} has no {name}")
+                    continue
+            modules[alias or name] = obj
+    for alias, obj in modules.items():
+        if isinstance(obj, type(re)):
+            for attr in re.findall(rf"\b{re.escape(alias)}\.(\w+)", code):
+                if not hasattr(obj, attr):
+                    problems.append(f"{obj.__name__} has no {attr}")
+    return problems
+
+
+def test_sketch_rules():
+    assert sketch_problems("from spintrack.filters.io import tape as T\nT.write_tape\n") == []
+    assert sketch_problems("from spintrack.filters.io import tape as T\nT.no_such_call(x)\n") == \
+        ["spintrack.filters.io.tape has no no_such_call"]
+
+
+@pytest.mark.parametrize("page", sorted(p.name for p in PAGE.parent.glob("*.md") if SKETCH.search(p.read_text())))
+def test_api_sketches_name_what_exists(page):
+    for code in SKETCH.findall((PAGE.parent / page).read_text(encoding="utf-8")):
+        assert sketch_problems(code) == []

@@ -22,6 +22,12 @@ import os
 import sys
 
 WIDTH = 100
+# Where the help column of the top-level page starts. Python 3.13's argparse measures the
+# sub-command names at their own indent (4), 3.10 and 3.11 at the options' (2), so with
+# "simulate-nav" the uncapped column is 18 on 3.13 and 16 before: capped at 16, the page is
+# the same on every supported Python (issue 17). The sub-command pages have no such list.
+TOP_HELP_POSITION = 16
+SUB_HELP_POSITION = 32
 
 
 def _subparsers(parser: argparse.ArgumentParser) -> dict:
@@ -31,11 +37,11 @@ def _subparsers(parser: argparse.ArgumentParser) -> dict:
     return {}
 
 
-def _help(parser: argparse.ArgumentParser) -> str:
+def _help(parser: argparse.ArgumentParser, position: int) -> str:
     saved = os.environ.get("COLUMNS")
     os.environ["COLUMNS"] = str(WIDTH)
     try:
-        parser.formatter_class = lambda prog: argparse.HelpFormatter(prog, width=WIDTH, max_help_position=32)
+        parser.formatter_class = lambda prog: argparse.HelpFormatter(prog, width=WIDTH, max_help_position=position)
         return parser.format_help().rstrip() + "\n"
     finally:
         if saved is None:
@@ -55,9 +61,9 @@ def reference_markdown() -> str:
              "do not edit by hand (a test compares this page with the generated text).",
              "Examples and exit statuses: [cli.md](cli.md); formats: [formats.md](formats.md).", "",
              "Commands: " + ", ".join(f"[{name}](#spintrack-{name})" for name in subs) + ".", "",
-             "## spintrack", "", "```text", _help(parser).rstrip(), "```", ""]
+             "## spintrack", "", "```text", _help(parser, TOP_HELP_POSITION).rstrip(), "```", ""]
     for name, sub in subs.items():
-        lines += [f"## spintrack {name}", "", "```text", _help(sub).rstrip(), "```", ""]
+        lines += [f"## spintrack {name}", "", "```text", _help(sub, SUB_HELP_POSITION).rstrip(), "```", ""]
     return "\n".join(lines)
 
 
