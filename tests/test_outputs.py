@@ -236,12 +236,16 @@ def test_a_killed_run_leaves_no_output_and_no_temporary_file(tmp_path, signum):
     sol.write_text(json.dumps(_solution_doc()))
     out = tmp_path / "out"
     out.mkdir()
-    proc = subprocess.Popen(_export_script(sol, out, 40_000), stderr=subprocess.PIPE, text=True)
+    # 400,000 epochs (the AEM cap is 1e6): minutes of work even idle, so the signal always comes while it computes
+    # a run started in the background by a non-interactive shell inherits SIGINT ignored (and then keeps it
+    # ignored, as nohup asks): the child gets the default disposition, as from a terminal
+    proc = subprocess.Popen(_export_script(sol, out, 400_000), stderr=subprocess.PIPE, text=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
     deadline = time.time() + 120
     while not _temps(out) and time.time() < deadline and proc.poll() is None:
         time.sleep(0.05)
     assert _temps(out), "the outputs were not staged before the work"
-    time.sleep(1.0)
+    time.sleep(0.5)
     assert proc.poll() is None, "the export ended before the signal"
     proc.send_signal(signum)
     _, err = proc.communicate(timeout=120)
@@ -255,7 +259,7 @@ def test_a_sigkilled_runs_temporary_files_go_with_the_next_run(tmp_path):
     sol.write_text(json.dumps(_solution_doc()))
     out = tmp_path / "out"
     out.mkdir()
-    proc = subprocess.Popen(_export_script(sol, out, 40_000), stderr=subprocess.DEVNULL)
+    proc = subprocess.Popen(_export_script(sol, out, 400_000), stderr=subprocess.DEVNULL)
     deadline = time.time() + 120
     while len(_temps(out)) < 2 and time.time() < deadline:
         time.sleep(0.05)

@@ -7,6 +7,7 @@ lost-in-space star trackers do), cached on disk in ``cache_dir()``.
 from __future__ import annotations
 
 import hashlib
+import io
 from dataclasses import dataclass, field
 from functools import lru_cache
 
@@ -59,10 +60,13 @@ def _pair_table_cached(key: tuple, directions_bytes: bytes, n: int, decade: int)
     keep = sep <= MAX_PAIR_SEP_DEG
     order = np.argsort(sep[keep], kind="stable")
     sep, i, j = sep[keep][order], i[keep][order].astype(np.int32), j[keep][order].astype(np.int32)
-    try:
-        tmp = path.with_suffix(".tmp.npz")
-        np.savez(tmp, sep=sep, i=i, j=j)
-        tmp.replace(path)
+    try:        # a unique temporary renamed into place: two processes building the table never mix their bytes
+        from spintrack.models.atomic import atomic_write
+
+        buffer = io.BytesIO()
+        np.savez(buffer, sep=sep, i=i, j=j)
+        with atomic_write(path, mode="wb", alone=True) as handle:
+            handle.write(buffer.getvalue())
     except OSError:
         pass
     return sep, i, j
