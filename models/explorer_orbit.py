@@ -81,7 +81,7 @@ def _mean_elements_position(orbit: Orbit, t_s):
     el = me.from_j2(orbit.a_km, orbit.e, np.radians(orbit.inclination_deg), np.radians(orbit.raan_deg),
                     np.radians(orbit.argp_deg), np.radians(orbit.mean_anomaly_deg))
     t = np.atleast_1d(np.asarray(t_s, dtype=float))
-    return np.asarray(me.position(el, t), dtype=float).T.reshape(t.shape + (3,))
+    return me.positions_at(el, t).T.reshape(t.shape + (3,))
 
 
 def position_km(orbit: Orbit, t_s):

@@ -50,6 +50,7 @@ from spintrack.models.jaxconfig import jax, jnp
 from spintrack.models.orbit.forces import GM_EARTH_KM3_S2, R_EARTH_KM, unnormalized_coefficients
 
 __all__ = [
+    "positions_at",
     "MOORE_K_MM3_REV2_DAY2",
     "J2",
     "MeanElements",
@@ -140,6 +141,28 @@ def position(el, t_s):
     return R * jnp.stack([u_c * jnp.cos(raan) - u_s * ci * jnp.sin(raan),
                           u_c * jnp.sin(raan) + u_s * ci * jnp.cos(raan),
                           u_s * si])
+
+
+_position_compiled = jax.jit(position)
+
+
+def positions_at(el, t_s) -> np.ndarray:
+    """:func:`position` at N times for a numpy caller: (3, N) km as numpy.
+
+    One compiled kernel per power-of-two length (the times are padded with the last one), where
+    calling :func:`position` eagerly compiles each of its ~20 operations again for every new N.
+
+    >>> el = from_j2(7008.0, 0.07, 0.5, 1.0, 2.0, 0.3)
+    >>> bool(np.allclose(positions_at(el, np.array([0.0, 60.0, 120.0])), position(el, np.array([0.0, 60.0, 120.0]))))
+    True
+    """
+    t = np.asarray(t_s, dtype=np.float64).reshape(-1)
+    n = t.size
+    if n == 0:
+        return np.zeros((3, 0))
+    m = 1 << (n - 1).bit_length()
+    padded = np.concatenate([t, np.full(m - n, t[-1])])
+    return np.asarray(_position_compiled(el, padded), dtype=np.float64)[:, :n]
 
 
 def position_velocity(el, t_s):
