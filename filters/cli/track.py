@@ -3,7 +3,7 @@
 ::
 
     spintrack track TAPE --config CFG --filter ekf|ukf --out SOLUTION.json
-                    [--stream] [--smooth] [--truth TRUTH.json] [--free a,b,c]
+                    [--stream] [--live [--replay-speed X]] [--smooth] [--truth TRUTH.json] [--free a,b,c]
                     [--axis-noise ARCSEC_PER_SQRT_H] [--labels-from-truth]
 
 ``TAPE`` may be ``-``: rows are read from standard input as they arrive
@@ -17,7 +17,9 @@ row of the next set, or the end of the input), so a file and the same rows from 
 bit-identical solutions. With ``--stream`` each state update is printed as one
 ``spintrack-stream/1`` JSON line on standard output when its data set has been tracked (time, tape
 row, source, slit, innovation, NIS, the posterior state at the update's time with its azimuth there
-``s_deg``, its 1-sigma, and the epoch's ``s0_deg``; docs/schemas/stream-line.schema.json). The
+``s_deg``, its 1-sigma, and the epoch's ``s0_deg``; docs/schemas/stream-line.schema.json). ``--live`` shows a dashboard of the pass on standard error,
+fed by the same callback (:mod:`spintrack.filters.report.live`); on a file, ``--replay-speed X`` feeds the rows at
+X times real time. Neither changes the solution. The
 final estimate is referred back to the tape
 epoch (``s0_deg`` in [0, 360)) and written as ``spintrack-solution/1`` with the ``consistency`` block
 (:mod:`spintrack.filters.estimation.consistency`); ``--truth`` adds NEES against a simulation truth
@@ -43,6 +45,11 @@ def register(subparsers) -> None:
     p.add_argument("--out", required=True, help="output solution (JSON)")
     p.add_argument("--stream", action="store_true",
                    help="one JSON line per state update on standard output (spintrack-stream/1)")
+    p.add_argument("--live", action="store_true",
+                   help="a live view of the pass on standard error: estimate and 1-sigma, windowed NIS, counts, "
+                        "events, latency (plain lines, at most one a second, when standard error is not a terminal)")
+    p.add_argument("--replay-speed", type=float, default=None, metavar="X",
+                   help="feed a tape file at X times real time from its times (default: as fast as possible)")
     p.add_argument("--smooth", action="store_true", help="RTS fixed-interval smoother over the pass")
     p.add_argument("--truth", help="simulation truth (spintrack-truth/1): NEES in the consistency block")
     p.add_argument("--labels-from-truth", action="store_true",
@@ -177,24 +184,98 @@ def _stream_updates(layout):
 PROVISIONAL_EVERY_S = 0.02     # --stream: the set so far shown at most this often when the input pauses
 
 
-def _track_stdin(engine, source, rows, show):
-    """Push the rows read from standard input; when the input pauses (``--stream``: ``show`` not None), show the
-    updates of the set so far that were not shown yet (provisional lines)."""
+LIVE_PROVISIONAL_EVERY_S = 0.1    # --live alone: the set so far worked out at most this often (10 Hz)
+
+
+class _Provisional:
+    """Shows the updates of the set so far that were not shown yet (provisional lines), at most every ``every``
+    seconds: called only when the input pauses, so the filter never waits for it."""
+
+    def __init__(self, engine, show, every):
+        self.engine, self.show, self.every = engine, show, every
+        self.set, self.row, self.last = None, -1, -1.0
+
+    def __call__(self, set_id):
+        import time
+
+        if self.show is None or time.perf_counter() - self.last < self.every:
+            return
+        self.last = time.perf_counter()
+        if self.set != set_id:
+            self.set, self.row = set_id, -1
+        for up, st in self.engine.provisional():
+            if up.row > self.row:
+                self.show(up, st, provisional=True)
+                self.row = up.row
+
+
+def _track_stdin(engine, source, rows, show, arrived=None, every=PROVISIONAL_EVERY_S):
+    """Push the rows read from standard input (``arrived(i)``: row ``i`` has been read); when the input pauses
+    (``show`` not None: ``--stream``, ``--live``), show the updates of the set so far that were not shown yet."""
+    pending = _Provisional(engine, show, every)
+    for i, row in enumerate(rows):
+        if arrived is not None:
+            arrived(i)
+        engine.push(row.set_id, row.t, row.kind, row.width, i)
+        if show is not None and not source.waiting():
+            pending(row.set_id)
+
+
+def _replay(engine, tape, speed, show, arrived=None, every=PROVISIONAL_EVERY_S):
+    """Push a tape's rows one by one (the same solution as pushing them whole), at ``speed`` times real time from
+    the tape's times (None: as fast as possible); while the next row is not yet due, show the set so far."""
     import time
 
-    shown_set, shown_row = None, -1
-    last = -1.0
-    for i, row in enumerate(rows):
-        engine.push(row.set_id, row.t, row.kind, row.width, i)
-        if show is None or source.waiting() or time.perf_counter() - last < PROVISIONAL_EVERY_S:
-            continue
-        last = time.perf_counter()
-        if shown_set != row.set_id:
-            shown_set, shown_row = row.set_id, -1
-        for up, st in engine.provisional():
-            if up.row > shown_row:
-                show(up, st, provisional=True)
-                shown_row = up.row
+    t, sid, kind, width = tape.t.tolist(), tape.set_id.tolist(), tape.kind.tolist(), tape.width.tolist()
+    pending = _Provisional(engine, show, every)
+    start = time.perf_counter()
+    for i in range(len(t)):
+        if speed is not None:
+            due = start + (t[i] - t[0]) / speed
+            while (wait := due - time.perf_counter()) > 0:
+                if show is not None and engine._rows and time.perf_counter() - pending.last >= pending.every:
+                    pending(sid[i - 1])
+                else:
+                    time.sleep(min(wait, 0.02))
+        if arrived is not None:
+            arrived(i)
+        engine.push(sid[i], t[i], kind[i], width[i], i)
+
+
+def _callbacks(stream, view, engine, live):
+    """``(on_update, on_event)`` of the engine: ``--stream``'s lines and the ``--live`` view (``engine()``: the
+    engine, for the view's counts; ``live``: standard input's rows), both fed by the one engine."""
+    if view is None:
+        return stream, _print_event
+
+    def on_update(up, st, provisional=False):
+        if stream is not None:
+            stream(up, st, provisional)
+        if not provisional:
+            _view_counts(view, engine(), live)
+        view.update(up, st, provisional)
+
+    def on_event(e):
+        _print_event(e)
+        view.event(e)
+
+    return on_update, on_event
+
+
+def _view_counts(view, engine, live):
+    tr = engine.tr
+    view.set_counts(tr.n_pulses, tr.n_isolated, sum(live.dropped.values()) if live is not None else 0)
+
+
+def _display(view):
+    """The ``--live`` display on standard error while the pass is tracked (nothing without ``--live``)."""
+    import contextlib
+
+    if view is None:
+        return contextlib.nullcontext()
+    from spintrack.filters.report.live import Display
+
+    return Display(view, sys.stderr)
 
 
 def _print_event(e):
@@ -273,9 +354,14 @@ def cmd_track(args) -> int:
         aem_sampling(args.aem_step)
     config = load_config(args.config)
     if config.sensor.type == "sun-earth":  # Explorer XI sun/earth rows (issue 7)
+        if args.live or args.replay_speed is not None:
+            raise UsageError("--live and --replay-speed: star-scanner tapes only (not sun/earth rows)")
         from spintrack.filters.cli.track_sun_earth import run as run_sun_earth
         return run_sun_earth(args, config, None)
     layout = _layout(args, config)
+    if args.replay_speed is not None and (args.tape == "-" or not args.replay_speed > 0):
+        raise UsageError("--replay-speed needs a tape file and a speed > 0" if args.tape != "-" else
+                         "--replay-speed: standard input arrives at its own pace (give a tape file)")
     if args.labels_from_truth and not args.truth:
         raise UsageError("--labels-from-truth needs --truth")
     noise = ProcessNoise() if args.axis_noise is None else ProcessNoise(axis_arcsec_per_sqrt_h=args.axis_noise)
@@ -303,22 +389,38 @@ def cmd_track(args) -> int:
     labels = _truth_labels(truth) if args.labels_from_truth else None
     init = batch_initializer(config, layout.free, labels=labels, rotation=rotation, frame=config.frame)
 
+    stream = _stream_updates(layout) if args.stream else None
+    view = None
+    if args.live:
+        from spintrack.filters.report.live import LiveView
+
+        view = LiveView(layout, title=f"spintrack track {'<stdin>' if tape is None else args.tape} ({args.filter})")
+    on_update, on_event = _callbacks(stream, view, lambda: engine, live)
     engine = ScanTracker(epoch, config, layout.free, settings, initializer=init, inflate=args.inflate,
-                         rotation=rotation, on_update=_stream_updates(layout) if args.stream else None,
-                         on_event=_print_event)
-    try:
-        if rows is None:
-            engine.push_rows(tape.set_id, tape.t, tape.kind, tape.width)
-        else:
-            _track_stdin(engine, source, rows, engine.on_update)
-            if live.dropped:
-                print(f"spintrack: track: <stdin>: {dropped_text(live.dropped)}", file=sys.stderr, flush=True)
-            if engine.tr.n_pulses == 0:
-                raise InputError("<stdin>", None, "no pulses read from stdin" + (
-                    f" ({dropped_text(live.dropped)})" if live.dropped else ""))
-        res = engine.finish(smooth=args.smooth)
-    except RuntimeError as exc:
-        raise InputError(args.tape if args.tape != "-" else "<stdin>", None, str(exc)) from None
+                         rotation=rotation, on_update=on_update, on_event=on_event)
+    every = PROVISIONAL_EVERY_S if args.stream else LIVE_PROVISIONAL_EVERY_S
+    arrived = view.arrived if view is not None else None
+    with _display(view):
+        try:
+            if rows is None and view is None and args.replay_speed is None:
+                engine.push_rows(tape.set_id, tape.t, tape.kind, tape.width)
+            elif rows is None:
+                _replay(engine, tape, args.replay_speed, on_update, arrived, every)
+            else:
+                _track_stdin(engine, source, rows, on_update, arrived, every)
+                if live.dropped:
+                    print(f"spintrack: track: <stdin>: {dropped_text(live.dropped)}", file=sys.stderr, flush=True)
+                if engine.tr.n_pulses == 0:
+                    raise InputError("<stdin>", None, "no pulses read from stdin" + (
+                        f" ({dropped_text(live.dropped)})" if live.dropped else ""))
+            res = engine.finish(smooth=args.smooth)
+        except RuntimeError as exc:
+            if view is not None:
+                view.finish("failed")
+            raise InputError(args.tape if args.tape != "-" else "<stdin>", None, str(exc)) from None
+        if view is not None:
+            _view_counts(view, engine, live)
+            view.finish("done")
 
     errors = covs = None
     if truth is not None:
