@@ -49,7 +49,8 @@ def register(subparsers) -> None:
                    help="a live view of the pass on standard error: estimate and 1-sigma, windowed NIS, counts, "
                         "events, latency (plain lines, at most one a second, when standard error is not a terminal)")
     p.add_argument("--replay-speed", type=float, default=None, metavar="X",
-                   help="feed a tape file at X times real time from its times (default: as fast as possible)")
+                   help="feed a tape file at X times real time from its times, waiting at most 2 s between two rows "
+                        "(default: as fast as possible)")
     p.add_argument("--smooth", action="store_true", help="RTS fixed-interval smoother over the pass")
     p.add_argument("--truth", help="simulation truth (spintrack-truth/1): NEES in the consistency block")
     p.add_argument("--labels-from-truth", action="store_true",
@@ -221,17 +222,22 @@ def _track_stdin(engine, source, rows, show, arrived=None, every=PROVISIONAL_EVE
             pending(row.set_id)
 
 
+REPLAY_MAX_WAIT_S = 2.0    # --replay-speed: the longest wall-time wait between two rows (gaps between data sets,
+#                            a row far out in time)
+
+
 def _replay(engine, tape, speed, show, arrived=None, every=PROVISIONAL_EVERY_S):
     """Push a tape's rows one by one (the same solution as pushing them whole), at ``speed`` times real time from
-    the tape's times (None: as fast as possible); while the next row is not yet due, show the set so far."""
+    the tape's times (None: as fast as possible), each wait between two rows at most :data:`REPLAY_MAX_WAIT_S`
+    (none when the time goes back); while the next row is not yet due, show the set so far."""
     import time
 
     t, sid, kind, width = tape.t.tolist(), tape.set_id.tolist(), tape.kind.tolist(), tape.width.tolist()
     pending = _Provisional(engine, show, every)
-    start = time.perf_counter()
+    due = time.perf_counter()
     for i in range(len(t)):
         if speed is not None:
-            due = start + (t[i] - t[0]) / speed
+            due += min(max(t[i] - t[i - 1], 0.0) / speed, REPLAY_MAX_WAIT_S) if i else 0.0
             while (wait := due - time.perf_counter()) > 0:
                 if show is not None and engine._rows and time.perf_counter() - pending.last >= pending.every:
                     pending(sid[i - 1])
