@@ -28,10 +28,11 @@ import math
 
 import numpy as np
 
+from spintrack.filters.report import style as st
 from spintrack.filters.report.inputs import ReportInputs
 
 ARCSEC = 3600.0
-FIGURE_DPI = 80
+FIGURE_DPI = st.DPI
 
 
 def _plt():
@@ -43,8 +44,8 @@ def _plt():
     return plt
 
 
-def _title(inp: ReportInputs, what: str) -> str:
-    return f"{what}\n{inp.tape_name} · {inp.method} · epoch {inp.epoch}"
+def _title(inp, what: str) -> str:
+    return st.title(inp, what)
 
 
 MAX_COLOURED_SOURCES = 15
@@ -53,24 +54,21 @@ OTHER_COLOUR = (0.35, 0.35, 0.35)
 
 
 def source_colours(names) -> dict:
-    """A colour per source: the ``MAX_COLOURED_SOURCES`` most frequent in
-    ``names`` (a list with repeats) get distinct colours (tab10, then Dark2),
-    the rest :data:`OTHER_COLOUR` (drawn and labelled as "other sources").
-    Greys are left out of the palette: grey marks noise."""
-    plt = _plt()
-    tab10, dark2 = list(plt.get_cmap("tab10").colors), list(plt.get_cmap("Dark2").colors)
-    cmap = tab10[:7] + tab10[8:] + dark2[:7]   # no greys: grey is noise
+    """A colour per source: the ``MAX_COLOURED_SOURCES`` most frequent in ``names`` (a list with
+    repeats) get their own colour, :func:`spintrack.filters.report.style.star_colour` (a function of
+    the source alone: the same in every figure and report), the rest :data:`OTHER_COLOUR` (drawn and
+    labelled as "other sources")."""
     counts = {}
     for n in names:
         if n:
             counts[n] = counts.get(n, 0) + 1
     ranked = sorted(counts, key=lambda n: (-counts[n], n))
-    return {n: (cmap[i] if i < MAX_COLOURED_SOURCES else OTHER_COLOUR) for i, n in enumerate(ranked)}
+    return {n: (st.star_colour(n) if i < MAX_COLOURED_SOURCES else OTHER_COLOUR) for i, n in enumerate(ranked)}
 
 
 def _groups(colours: dict):
     """``[(label, colour, [names])]``: coloured sources one by one, then the others together."""
-    out = [(n, c, [n]) for n, c in colours.items() if c != OTHER_COLOUR]
+    out = [(st.star_label(n), c, [n]) for n, c in colours.items() if c != OTHER_COLOUR]
     rest = [n for n, c in colours.items() if c == OTHER_COLOUR]
     if rest:
         out.append((f"{len(rest)} other sources", OTHER_COLOUR, rest))
@@ -85,40 +83,60 @@ def _member(names, members) -> np.ndarray:
 def _save(fig, path):
     from spintrack.models.atomic import atomic_write
 
-    with atomic_write(path, mode="wb") as handle:
-        fig.savefig(handle, format="png", dpi=FIGURE_DPI)
+    with st.house():
+        with atomic_write(path, mode="wb") as handle:
+            fig.savefig(handle, format="png", dpi=FIGURE_DPI)
     _plt().close(fig)
 
 
-def plot_residuals(inp: ReportInputs, path) -> None:
-    plt = _plt()
+def _drawn(build):
+    """``plot_X(inp, path)`` from ``figure_X(inp) -> (fig, stats)``: build in the house style, save, return stats."""
+    def plot(inp, path):
+        _plt()
+        with st.house():
+            fig, stats = build(inp)
+        _save(fig, path)
+        return stats
+
+    plot.__name__ = build.__name__.replace("figure_", "plot_")
+    plot.__doc__ = f"Draw :func:`{build.__name__}` into the PNG ``path``; returns its statistics (or None)."
+    return plot
+
+
+def figure_residuals(inp: ReportInputs):
+    _plt()
     colours = source_colours(inp.pulse_source)
-    fig, axes = plt.subplots(3, 1, figsize=(9, 7.5), sharex=True)
+    fig, axes = st.new_figure(6.2, 3, 1, sharex=True)
     t_min = inp.t_s / 60.0
     band = 3.0 * inp.sigma_us
     lim = max(4.0 * inp.sigma_us, float(np.percentile(np.abs(inp.residual_us), 99.5)) * 1.1 if inp.t_s.size else 1.0)
     for j, ax in zip((1, 2, 3), axes):
         on = inp.slit == j
-        ax.axhspan(-band, band, color="0.92", zorder=0)
-        ax.axhline(band, color="0.4", lw=0.8, ls="--")
-        ax.axhline(-band, color="0.4", lw=0.8, ls="--")
-        ax.axhline(0.0, color="0.2", lw=0.6)
+        ax.axhspan(-band, band, color="0.92", zorder=0, label=f"{st.PLUS_MINUS}3{st.SIGMA} = {st.pm(band)}")
+        ax.axhline(band, color="0.4", lw=0.6, ls="--")
+        ax.axhline(-band, color="0.4", lw=0.6, ls="--")
+        ax.axhline(0.0, color="0.2", lw=0.5)
         for label, colour, members in _groups(colours):
             m = on & _member(inp.source, members) & ~inp.rejected
             if m.any():
-                ax.plot(t_min[m], inp.residual_us[m], ".", ms=3, color=colour, label=label)
+                ax.plot(t_min[m], inp.residual_us[m], ".", ms=2.5, color=colour, label=label)
         rj = on & inp.rejected
         if rj.any():
-            ax.plot(t_min[rj], np.clip(inp.residual_us[rj], -lim, lim), "x", ms=4, color="k", label="rejected")
+            ax.plot(t_min[rj], np.clip(inp.residual_us[rj], -lim, lim), "x", ms=3.5, mew=0.8, color="k",
+                    label="rejected (clipped to the axis)")
         ax.set_ylim(-lim, lim)
-        ax.set_ylabel(f"slit {j}: O-C (us)")
-        ax.text(0.005, 0.95, f"+-3 sigma = +-{band:.0f} us", transform=ax.transAxes, va="top", fontsize=8)
+        ax.set_ylabel(f"slit {j}: O{st.MINUS}C ({st.US})")
     axes[-1].set_xlabel("time after epoch (min)")
-    handles, labels = axes[1].get_legend_handles_labels()
-    fig.legend(handles, labels, loc="center right", fontsize=7, markerscale=2, frameon=False)
-    fig.suptitle(_title(inp, "Transit-time residuals"), fontsize=10)
-    fig.subplots_adjust(right=0.82, top=0.9, hspace=0.12)
-    _save(fig, path)
+    seen = {}
+    for ax in axes:
+        for h, lab in zip(*ax.get_legend_handles_labels()):
+            seen.setdefault(lab, h)
+    fig.legend(list(seen.values()), list(seen), loc="outside right center", markerscale=2, frameon=False)
+    fig.suptitle(_title(inp, "Transit-time residuals"))
+    return fig, None
+
+
+plot_residuals = _drawn(figure_residuals)
 
 
 def residual_means(inp: ReportInputs) -> list:
@@ -135,17 +153,36 @@ def residual_means(inp: ReportInputs) -> list:
     return out
 
 
-def plot_residual_means(inp: ReportInputs, path) -> None:
-    plt = _plt()
+SIGNIFICANT_MIN_N = 5
+SIGNIFICANT_K = 3.0
+
+
+def significant_means(inp: ReportInputs) -> tuple:
+    """``(tested, significant)``: the source/slit groups with at least :data:`SIGNIFICANT_MIN_N` used
+    transits, and those of them whose mean lies beyond :data:`SIGNIFICANT_K` standard errors, most
+    significant first. report.md lists these; the residual-means figure marks them."""
+    tested = [r for r in residual_means(inp) if r["n"] >= SIGNIFICANT_MIN_N]
+    big = sorted((r for r in tested if abs(r["mean_us"]) > SIGNIFICANT_K * r["standard_error_us"]),
+                 key=lambda r: -abs(r["mean_us"]) / r["standard_error_us"])
+    return tested, big
+
+
+def figure_residual_means(inp: ReportInputs):
+    _plt()
     rows = residual_means(inp)
+    _, big = significant_means(inp)
+    marked = {(r["source"], r["slit"]) for r in big}
     total = {}
     for r in rows:
         total[r["source"]] = total.get(r["source"], 0) + r["n"]
     ranked = sorted(total, key=lambda n: (-total[n], n))
-    names = ranked[:MAX_BAR_SOURCES]
-    fig, ax = plt.subplots(figsize=(9, 4.8))
+    flagged = [n for n in ranked if any((n, j) in marked for j in (1, 2, 3))]
+    names = (flagged + [n for n in ranked if n not in flagged])[:MAX_BAR_SOURCES]
+    names = [n for n in ranked if n in set(names)]          # by number of transits, significant ones kept
+    fig, ax = st.new_figure(4.2)
     width = 0.27
-    slit_colour = {1: "tab:blue", 2: "tab:orange", 3: "tab:green"}
+    slit_colour = {1: "#4477aa", 2: "#ee7733", 3: "#228833"}
+    tops = []
     for j in (1, 2, 3):
         xs, ms, es = [], [], []
         for i, n in enumerate(names):
@@ -154,18 +191,33 @@ def plot_residual_means(inp: ReportInputs, path) -> None:
                 xs.append(i + (j - 2) * width)
                 ms.append(r[0]["mean_us"])
                 es.append(r[0]["standard_error_us"])
-        ax.bar(xs, ms, width, yerr=es, color=slit_colour[j], label=f"slit {j}", capsize=1.5, error_kw={"lw": 0.7})
-    ax.axhline(0.0, color="k", lw=0.6)
+                if (n, j) in marked:
+                    tops.append((xs[-1], ms[-1], es[-1]))
+        ax.bar(xs, ms, width, yerr=es, color=slit_colour[j], label=f"slit {j}", capsize=1.2,
+               error_kw={"lw": 0.6, "capthick": 0.6})
+    if tops:
+        xs = [x for x, _, _ in tops]
+        ys = [m + math.copysign(e, m) * 1.6 for _, m, e in tops]
+        ax.plot(xs, ys, "*", color="k", ms=6,
+                label=f"beyond {SIGNIFICANT_K:.0f} standard errors (as report.md)")
+        for x, y in zip(xs, ys):
+            ax.update_datalim([(x, y * 1.15)])
+        ax.autoscale_view()
+    ax.axhline(0.0, color="k", lw=0.5)
     ax.set_xticks(range(len(names)))
-    ax.set_xticklabels(names, rotation=60, ha="right", fontsize=7)
-    ax.set_ylabel("mean O-C (us), +-1 standard error")
+    ax.set_xticklabels([st.star_label(n) for n in names], rotation=60, ha="right", fontsize=6.5)
+    ax.set_xlim(-0.6, len(names) - 0.4)
+    ax.set_ylabel(f"mean O{st.MINUS}C ({st.US}), {st.PLUS_MINUS}1 standard error")
+    note = ""
     if len(ranked) > len(names):
-        ax.text(0.01, 0.02, f"the {len(names)} sources with most transits; {len(ranked) - len(names)} others not shown "
-                "(report.md lists the significant means)", transform=ax.transAxes, fontsize=7)
-    ax.legend(fontsize=8)
-    ax.set_title(_title(inp, "Mean residual per source and slit"), fontsize=10)
-    fig.tight_layout()
-    _save(fig, path)
+        note = (f"the {len(names)} sources with most transits (and every significant one); "
+                f"{len(ranked) - len(names)} others not shown")
+    fig.legend(loc="outside lower center", ncol=4, frameon=False, title=note or None, title_fontsize=6.5)
+    fig.suptitle(_title(inp, "Mean residual per source and slit"))
+    return fig, None
+
+
+plot_residual_means = _drawn(figure_residual_means)
 
 
 def spin_azimuth_deg(doc, t_s):
@@ -184,9 +236,11 @@ def triplet_members(scan, source, slit) -> np.ndarray:
     return np.array([bool(s) and seen.get((int(sc), s), set()) >= {1, 2, 3} for sc, s in zip(scan, source)])
 
 
-def plot_pulse_map(inp: ReportInputs, path) -> dict:
-    """Folded pulse map; returns counts (pulses, noise, triplet members)."""
-    plt = _plt()
+def figure_pulse_map(inp: ReportInputs):
+    """Folded pulse map; its statistics are counts (pulses, noise, triplet members, scans)."""
+    from matplotlib.lines import Line2D
+
+    _plt()
     s = spin_azimuth_deg(inp.solution, inp.pulse_t_s)
     az = np.mod(s, 360.0)
     rev = np.floor(s / 360.0).astype(np.int64)
@@ -194,39 +248,47 @@ def plot_pulse_map(inp: ReportInputs, path) -> dict:
     labelled = np.array([bool(x) for x in inp.pulse_source])
     trip = triplet_members(scan, inp.pulse_source, inp.pulse_slit)
     colours = source_colours(inp.pulse_source)
-    fig, (ah, ax) = plt.subplots(2, 1, figsize=(9, 8), sharex=True, gridspec_kw={"height_ratios": [1, 3.2]})
+    fig, (ah, ax) = st.new_figure(7.4, 2, 1, sharex=True, gridspec_kw={"height_ratios": [1, 3.2]})
     bins = np.linspace(0, 360, 721)
-    ah.hist(az[~labelled], bins=bins, color="0.6", label="noise / unlabelled")
-    ah.hist(az[labelled], bins=bins, color="tab:blue", alpha=0.8, label="identified")
+    ah.hist(az[~labelled], bins=bins, color=st.NOISE_COLOUR, label="noise / unlabelled")
+    ah.hist(az[labelled], bins=bins, color="#4477aa", alpha=0.8, label="identified")
     ah.set_yscale("log")
-    ah.set_ylabel("pulses per 0.5 deg")
-    ah.legend(fontsize=7, loc="upper right")
-    ax.plot(az[~labelled], scan[~labelled], ".", ms=1.5, color="0.7", label="noise / unlabelled")
+    ah.set_ylabel(f"pulses per 0.5{st.DEGREE}")
+    ax.plot(az[~labelled], scan[~labelled], ".", ms=1.2, color=st.NOISE_COLOUR, label="noise / unlabelled")
     for label, colour, members in _groups(colours):
         m = _member(inp.pulse_source, members)
         full, part = m & trip, m & ~trip
         if full.any():
-            ax.plot(az[full], scan[full], "o", ms=2.2, color=colour, label=label)
+            ax.plot(az[full], scan[full], "o", ms=1.8, mew=0, color=colour, label=label)
         if part.any():
-            ax.plot(az[part], scan[part], "o", ms=2.2, mfc="none", mew=0.5, color=colour,
+            ax.plot(az[part], scan[part], "o", ms=1.8, mfc="none", mew=0.5, color=colour,
                     label=None if full.any() else label)
-    # data-set boundaries
+    # data-set boundaries, dotted at print size
+    bounds = 0
     for sid in np.unique(inp.pulse_set)[1:]:
         first = scan[inp.pulse_set == sid].min()
-        ax.axhline(first - 0.5, color="k", lw=0.4, ls=":")
+        ax.axhline(first - 0.5, color="k", lw=0.7, ls=st.DOTTED)
+        bounds += 1
     ax.set_xlim(0, 360)
     ax.set_ylim(scan.max() + 1 if scan.size else 1, -1)
-    ax.set_xlabel("spin azimuth s(t) mod 360 (deg)")
-    ax.set_ylabel("scan number (dotted: data-set boundaries)")
-    fig.text(0.01, 0.01, "filled: pulse of a full triplet (slits 1, 2, 3) in that scan; open: single or pair; "
-             "grey: noise or unlabelled", fontsize=7)
+    ax.xaxis.set_major_locator(__import__("matplotlib.ticker", fromlist=["MultipleLocator"]).MultipleLocator(45))
+    st.integer_ticks(ax.yaxis)
+    ax.set_xlabel(f"spin azimuth s(t) mod 360 ({st.DEGREE})")
+    ax.set_ylabel("scan number")
     handles, labels = ax.get_legend_handles_labels()
-    fig.legend(handles, labels, loc="center right", fontsize=7, markerscale=3, frameon=False)
-    fig.suptitle(_title(inp, "Folded pulse map"), fontsize=10)
-    fig.subplots_adjust(right=0.8, top=0.91, bottom=0.09, hspace=0.05)
-    _save(fig, path)
-    return {"pulses": int(az.size), "noise": int((~labelled).sum()), "triplet_members": int(trip.sum()),
-            "scans": int(scan.max() + 1) if scan.size else 0}
+    handles += [Line2D([], [], ls="none", marker="o", ms=3, color="0.2"),
+                Line2D([], [], ls="none", marker="o", ms=3, mfc="none", mew=0.6, color="0.2")]
+    labels += ["filled: full triplet (slits 1, 2, 3) in the scan", "open: single pulse or pair"]
+    if bounds:
+        handles.append(Line2D([], [], color="k", lw=0.7, ls=st.DOTTED))
+        labels.append("data-set boundary")
+    fig.legend(handles, labels, loc="outside right center", markerscale=1.6, frameon=False)
+    fig.suptitle(_title(inp, "Folded pulse map"))
+    return fig, {"pulses": int(az.size), "noise": int((~labelled).sum()), "triplet_members": int(trip.sum()),
+                 "scans": int(scan.max() + 1) if scan.size else 0}
+
+
+plot_pulse_map = _drawn(figure_pulse_map)
 
 
 def _axis_xyz(xi1_deg, xi2_deg):
@@ -272,12 +334,16 @@ def _xi_cov(doc):
 
 
 def _ellipse(ax, xy, cov_tp, colour, **kw):
+    """A 1-sigma ellipse of the 2x2 covariance ``cov_tp`` about ``xy``; returns its bounding box
+    ``(lo, hi)`` (half-extents sqrt of the diagonal) so that the axes can be set to contain it."""
     from matplotlib.patches import Ellipse
 
     w, v = np.linalg.eigh(cov_tp)
     w = np.sqrt(np.maximum(w, 0.0))
     angle = math.degrees(math.atan2(v[1, 1], v[0, 1]))
     ax.add_patch(Ellipse(xy, 2 * w[1], 2 * w[0], angle=angle, fill=False, color=colour, **kw))
+    half = np.sqrt(np.maximum(np.diag(cov_tp), 0.0))
+    return np.asarray(xy, dtype=float) - half, np.asarray(xy, dtype=float) + half
 
 
 def tangent_covariance(xi1, xi2, cov_xi_deg2, centre):
@@ -291,33 +357,35 @@ def tangent_covariance(xi1, xi2, cov_xi_deg2, centre):
     return J @ cov_xi_deg2 @ J.T
 
 
+ELLIPSE_FRACTIONS = (0.25, 0.5, 0.75, 1.0)
+
+
 def _draw_filter_track(fig, ax, fs, centre):
     """The filter's posterior axis along the pass (``fs``: the re-run's series), coloured by time,
-    with ellipses at five instants; the view is set to the last 80 % of the pass."""
+    with labelled 1-sigma ellipses at a quarter, half, three quarters and the end of the pass.
+    Returns ``(lo, hi, outside)``: the box the view must contain (the last 80 % of the track and every
+    ellipse) and the early updates left outside it (the start, from an inflated covariance, wanders far)."""
     tr = np.array([_axis_xyz(a, b) for a, b in fs["axis_xi_deg"]])
     txy = tangent_plane_arcsec(tr, centre)
     t_min = fs["t_s"] / 60.0
-    sc = ax.scatter(txy[:, 0], txy[:, 1], c=t_min, s=2, cmap="viridis", zorder=1)
-    fig.colorbar(sc, ax=ax, shrink=0.7, label="filter posterior: time after epoch (min)")
+    sc = ax.scatter(txy[:, 0], txy[:, 1], c=t_min, s=1.5, cmap="viridis", zorder=1, linewidths=0)
+    fig.colorbar(sc, ax=ax, shrink=0.8, label="filter posterior: time after epoch (min)")
     n = len(txy)
-    for k in np.unique(np.linspace(n // 5, n - 1, 5).astype(int)):
-        a, b = fs["axis_xi_deg"][k]
-        _ellipse(ax, txy[k], tangent_covariance(a, b, fs["axis_cov_deg2"][k], centre),
-                 sc.cmap(sc.norm(t_min[k])), lw=0.8)
-    # view: the last 80 % of the pass (the start, from an inflated covariance, wanders far)
     late = txy[n // 5:]
     lo, hi = late.min(axis=0), late.max(axis=0)
-    pad = 0.15 * max(float((hi - lo).max()), 2.0)
-    view_lo, view_hi = lo - pad, hi + pad
-    outside = int(np.sum(np.any((txy < view_lo) | (txy > view_hi), axis=1)))
-    ax.set_xlim(view_lo[0], view_hi[0])
-    ax.set_ylim(view_lo[1], view_hi[1])
-    ax.set_aspect("equal", adjustable="box")
-    if outside:
-        ax.text(0.01, 0.07, f"{outside} early updates outside the view", transform=ax.transAxes, fontsize=7)
+    for k in sorted({min(n - 1, max(0, int(round(f * (n - 1))))) for f in ELLIPSE_FRACTIONS}):
+        a, b = fs["axis_xi_deg"][k]
+        colour = sc.cmap(sc.norm(t_min[k]))
+        e_lo, e_hi = _ellipse(ax, txy[k], tangent_covariance(a, b, fs["axis_cov_deg2"][k], centre), colour, lw=0.8)
+        lo, hi = np.minimum(lo, e_lo), np.maximum(hi, e_hi)
+        ax.annotate(f"{t_min[k]:.1f} min", (e_hi[0], txy[k][1]), textcoords="offset points", xytext=(2, 0),
+                    ha="left", va="center", fontsize=6, color="0.15")
+    outside = int(np.sum(np.any((txy < lo) | (txy > hi), axis=1)))
+    return lo, hi, outside
 
 
-def plot_sky_track(inp: ReportInputs, path) -> dict:
+def figure_sky_track(inp: ReportInputs):
+    _plt()
     plt = _plt()
     doc = inp.solution
     pts = axis_points(doc)
@@ -326,43 +394,61 @@ def plot_sky_track(inp: ReportInputs, path) -> dict:
     vecs = np.array([_axis_xyz(q["xi1"], q["xi2"]) for q in pts] or [_axis_xyz(whole["xi1"], whole["xi2"])])
     centre = vecs.mean(axis=0)
     centre /= np.linalg.norm(centre)
-    fig, ax = plt.subplots(figsize=(6.5, 6))
-    cmap = plt.get_cmap("viridis")
+    fig, ax = st.new_figure(5.6)
+    cmap = plt.get_cmap("plasma")
     xy = tangent_plane_arcsec(vecs, centre) if pts else np.zeros((0, 2))
+    boxes = [(xy[k], xy[k]) for k in range(len(pts))]
     for k, q in enumerate(pts):
-        col = cmap(k / max(len(pts) - 1, 1))
-        ax.plot(*xy[k], "o", color=col, ms=5)
+        col = cmap(0.85 * k / max(len(pts) - 1, 1))
+        ax.plot(*xy[k], "o", color=col, ms=4, label="per-set axis (1" + st.SIGMA + ")" if k == 0 else None)
         if q["cov"] is not None:
-            _ellipse(ax, xy[k], tangent_covariance(q["xi1"], q["xi2"], q["cov"], centre), col, lw=1.0)
-        ax.annotate(q["label"].replace("set ", ""), xy[k], textcoords="offset points", xytext=(4, 4), fontsize=7)
+            boxes.append(_ellipse(ax, xy[k], tangent_covariance(q["xi1"], q["xi2"], q["cov"], centre), col, lw=0.9))
+        ax.annotate(q["label"], xy[k], textcoords="offset points", xytext=(4, 4), fontsize=6.5, color=col)
     if len(pts) > 1:
-        ax.plot(xy[:, 0], xy[:, 1], "-", color="0.6", lw=0.7, zorder=0)
+        ax.plot(xy[:, 0], xy[:, 1], "-", color="0.6", lw=0.6, zorder=0)
     fs = inp.filter_series or {}
-    if "axis_xi_deg" in fs and len(fs["axis_xi_deg"]):
-        _draw_filter_track(fig, ax, fs, centre)
+    outside = 0
+    has_track = "axis_xi_deg" in fs and len(fs["axis_xi_deg"])
+    if has_track:
+        lo, hi, outside = _draw_filter_track(fig, ax, fs, centre)
+        boxes.append((lo, hi))
     w = tangent_plane_arcsec(_axis_xyz(whole["xi1"], whole["xi2"]), centre)[0]
-    ax.plot(*w, "*", color="tab:red", ms=11, label=whole["label"])
+    ax.plot(*w, "*", color="#cc3311", ms=9, label=f"{whole['label']} (1{st.SIGMA})" if whole["cov"] is not None
+            else whole["label"])
+    boxes.append((w, w))
     if whole["cov"] is not None:
-        _ellipse(ax, w, tangent_covariance(whole["xi1"], whole["xi2"], whole["cov"], centre), "tab:red", lw=1.2)
+        boxes.append(_ellipse(ax, w, tangent_covariance(whole["xi1"], whole["xi2"], whole["cov"], centre),
+                              "#cc3311", lw=1.1))
     if inp.truth is not None:
         tp = inp.truth["parameters"]
         tt = tangent_plane_arcsec(_axis_xyz(tp["xi1_deg"], tp["xi2_deg"]), centre)[0]
-        ax.plot(*tt, "+", color="k", ms=12, mew=1.5, label="truth")
-    if "axis_xi_deg" not in fs:
-        ax.set_aspect("equal", adjustable="datalim")
-    ax.set_xlabel("east of mean axis (arcsec)")
-    ax.set_ylabel("north of mean axis (arcsec)")
-    ax.grid(alpha=0.3)
+        ax.plot(*tt, "+", color="k", ms=10, mew=1.3, label="truth")
+        boxes.append((tt, tt))
+    # the view contains every ellipse and marker (and the filter's track after its first 20 %)
+    lo = np.min([b[0] for b in boxes], axis=0)
+    hi = np.max([b[1] for b in boxes], axis=0)
+    span = max(float((hi - lo).max()), 2.0)
+    mid = 0.5 * (lo + hi)
+    half = 0.5 * span * 1.12
+    ax.set_xlim(mid[0] - half, mid[0] + half)
+    ax.set_ylim(mid[1] - half, mid[1] + half)
+    ax.set_aspect("equal", adjustable="box")
     ra, dec = (float(v) for v in _ra_dec(centre))
-    ax.text(0.01, 0.01, f"mean axis RA {ra:.4f} deg, Dec {dec:.4f} deg; ellipses 1 sigma"
-            + ("" if pts or "axis_xi_deg" in fs else "\n(no per-set solutions: run solve --per-set)"),
-            transform=ax.transAxes, fontsize=7)
-    ax.legend(fontsize=8, loc="upper right")
-    ax.set_title(_title(inp, "Spin-axis track on the sky"), fontsize=10)
-    fig.tight_layout()
-    _save(fig, path)
-    return {"sets": len(pts), "mean_ra_deg": ra, "mean_dec_deg": dec,
-            "spread_arcsec": float(np.sqrt(np.mean(np.sum(xy ** 2, axis=1)))) if len(pts) else None}
+    note = f"mean axis RA {ra:.4f}{st.DEGREE}, Dec {dec:.4f}{st.DEGREE}; ellipses 1{st.SIGMA}"
+    if outside:
+        note += f"; {outside} early filter updates outside the view"
+    if not pts and not has_track:
+        note += "\n(no per-set solutions: run solve --per-set)"
+    ax.set_xlabel("east of mean axis (arcsec)\n" + note)
+    ax.set_ylabel("north of mean axis (arcsec)")
+    ax.grid(alpha=0.3, lw=0.4)
+    fig.legend(loc="outside lower center", ncol=4, frameon=False)
+    fig.suptitle(_title(inp, "Spin-axis track on the sky"))
+    return fig, {"sets": len(pts), "mean_ra_deg": ra, "mean_dec_deg": dec,
+                 "spread_arcsec": float(np.sqrt(np.mean(np.sum(xy ** 2, axis=1)))) if len(pts) else None}
+
+
+plot_sky_track = _drawn(figure_sky_track)
 
 
 def _ra_dec(axis):
@@ -379,77 +465,88 @@ def running_mean(x, window: int):
     return (c[window:] - c[:-window]) / window
 
 
-def plot_nis(inp: ReportInputs, path) -> dict:
+def figure_nis(inp: ReportInputs):
     from scipy.stats import chi2
 
-    plt = _plt()
+    _plt()
     fs = inp.filter_series
     cons = inp.solution.get("consistency") or {}
     window = int(cons.get("nis_window", 100))
     has_nees = "nees" in fs
-    fig, axes = plt.subplots(2 if has_nees else 1, 1, figsize=(9, 6.5 if has_nees else 4), sharex=True, squeeze=False)
+    fig, axes = st.new_figure(5.6 if has_nees else 3.6, 2 if has_nees else 1, 1, sharex=True, squeeze=False)
     ax = axes[0, 0]
     t_min = fs["t_s"] / 60.0
-    ax.plot(t_min, fs["nis"], ".", ms=1.5, color="0.65", label="NIS per update")
+    ax.plot(t_min, fs["nis"], ".", ms=1.2, color=st.NOISE_COLOUR, label="NIS per update")
     rm = running_mean(fs["nis"], window)
     lo, hi = chi2.ppf([0.025, 0.975], window) / window
     inside = float(np.mean((rm >= lo) & (rm <= hi))) if rm.size else float("nan")
     if rm.size:
-        ax.plot(t_min[window - 1:], rm, "-", color="tab:blue", lw=1.2, label=f"mean of {window}")
-    ax.axhline(1.0, color="k", lw=0.6)
-    ax.axhline(lo, color="tab:red", ls="--", lw=0.9, label=f"95 % bounds of a {window}-mean")
-    ax.axhline(hi, color="tab:red", ls="--", lw=0.9)
-    ax.axhline(chi2.ppf(0.999, 1), color="0.3", ls=":", lw=0.8, label="gate chi2(1) 99.9 %")
+        ax.plot(t_min[window - 1:], rm, "-", color="#4477aa", lw=1.1, label=f"mean of {window}")
+    ax.axhline(1.0, color="k", lw=0.5)
+    ax.axhline(lo, color="#cc3311", ls="--", lw=0.8, label=f"95 % bounds of a {window}-mean")
+    ax.axhline(hi, color="#cc3311", ls="--", lw=0.8)
+    ax.axhline(chi2.ppf(0.999, 1), color="0.3", ls=st.DOTTED, lw=0.8, label="gate χ²(1) 99.9 %")
     ax.set_yscale("log")
     ax.set_ylim(1e-4, max(20.0, float(np.max(fs["nis"])) * 1.5 if fs["nis"].size else 20.0))
     ax.set_ylabel("NIS (1 dof)")
-    ax.legend(fontsize=7, loc="lower right", ncol=2)
     out = {"nis_running_inside95": inside, "nis_mean": float(np.mean(fs["nis"])) if fs["nis"].size else None}
     if has_nees:
         a2 = axes[1, 0]
         n = fs["nees_dim"]
-        a2.plot(t_min, fs["nees"], "-", color="tab:purple", lw=0.8, label=f"NEES ({n} states)")
+        a2.plot(t_min, fs["nees"], "-", color="#aa3377", lw=0.8, label=f"NEES ({n} states)")
         l2, h2 = chi2.ppf([0.025, 0.975], n)
-        a2.axhline(n, color="k", lw=0.6)
-        a2.axhline(l2, color="tab:red", ls="--", lw=0.9, label=f"chi2({n}) 95 % bounds")
-        a2.axhline(h2, color="tab:red", ls="--", lw=0.9)
+        a2.axhline(n, color="k", lw=0.5)
+        a2.axhline(l2, color="#ee7733", ls="--", lw=0.8, label=f"χ²({n}) 95 % bounds")
+        a2.axhline(h2, color="#ee7733", ls="--", lw=0.8)
         a2.set_yscale("log")
         a2.set_ylabel("NEES")
-        a2.legend(fontsize=7, loc="upper right")
         out["nees_inside95"] = float(np.mean((fs["nees"] >= l2) & (fs["nees"] <= h2)))
         out["nees_mean"] = float(np.mean(fs["nees"]))
     axes[-1, 0].set_xlabel("time after epoch (min)")
-    fig.suptitle(_title(inp, "Filter consistency: NIS" + (" and NEES against the truth" if has_nees else "")),
-                 fontsize=10)
-    fig.tight_layout()
-    _save(fig, path)
-    return out
+    handles, labels = [], []
+    for a in axes[:, 0]:
+        h, lab = a.get_legend_handles_labels()
+        handles += h
+        labels += lab
+    fig.legend(handles, labels, loc="outside lower center", ncol=3, frameon=False, markerscale=3)
+    what = "Filter consistency: NIS" + (" and NEES against the truth" if has_nees else "")
+    fig.suptitle(f"{what} of the {st.filter_shown(inp.method)}\n"
+                 f"{st.pass_words(inp.metadata, inp.tape_name, inp.epoch)}")
+    return fig, out
 
 
-def plot_whiteness(inp: ReportInputs, path) -> dict:
+plot_nis = _drawn(figure_nis)
+
+
+def figure_whiteness(inp: ReportInputs):
     from spintrack.filters.estimation.consistency import whiteness
 
-    plt = _plt()
+    _plt()
     fs = inp.filter_series
     lags = int(((inp.solution.get("consistency") or {}).get("whiteness") or {}).get("ljung_box_lags") or 20)
     w = whiteness(fs["innovation_us"] / np.sqrt(fs["S_us2"]), lags=lags)
     rho = np.asarray(w["autocorrelation"])
     band = w["autocorrelation_band95"]
-    fig, ax = plt.subplots(figsize=(7, 3.8))
+    fig, ax = st.new_figure(3.4)
     lags = np.arange(1, rho.size + 1)
-    ax.vlines(lags, 0, rho, color="tab:blue", lw=2)
-    ax.plot(lags, rho, "o", color="tab:blue", ms=3)
     ax.axhspan(-band, band, color="0.9", zorder=0)
-    ax.axhline(band, color="tab:red", ls="--", lw=0.9, label=f"95 % band +-{band:.3f}")
-    ax.axhline(-band, color="tab:red", ls="--", lw=0.9)
-    ax.axhline(0, color="k", lw=0.6)
+    ax.vlines(lags, 0, rho, color="#4477aa", lw=1.6)
+    ax.plot(lags, rho, "o", color="#4477aa", ms=2.5, label="autocorrelation")
+    ax.axhline(band, color="#cc3311", ls="--", lw=0.8, label=f"95 % band {st.PLUS_MINUS}{band:.3f}")
+    ax.axhline(-band, color="#cc3311", ls="--", lw=0.8)
+    ax.axhline(0, color="k", lw=0.5)
     ax.set_xlabel("lag (updates)")
+    st.integer_ticks(ax.xaxis)
+    ax.set_xlim(0.3, rho.size + 0.7)
     ax.set_ylabel("autocorrelation")
-    ax.set_ylim(-max(0.1, 2.5 * band, 1.2 * np.abs(rho).max()), max(0.1, 2.5 * band, 1.2 * np.abs(rho).max()))
-    ax.text(0.01, 0.03, f"Ljung-Box Q = {w['ljung_box_q']:.1f} over {w['ljung_box_lags']} lags, "
-            f"p = {w['ljung_box_p']:.3f}", transform=ax.transAxes, fontsize=8)
-    ax.legend(fontsize=8, loc="upper right")
-    ax.set_title(_title(inp, "Normalised innovation autocorrelation"), fontsize=10)
-    fig.tight_layout()
-    _save(fig, path)
-    return w
+    lim = max(0.1, 2.5 * band, 1.2 * np.abs(rho).max())
+    ax.set_ylim(-lim, lim)
+    ax.set_title(f"Ljung-Box Q = {w['ljung_box_q']:.1f} over {w['ljung_box_lags']} lags, "
+                 f"p = {w['ljung_box_p']:.3f}", fontsize=7.5)
+    fig.legend(loc="outside lower center", ncol=2, frameon=False)
+    fig.suptitle(f"Normalised innovation autocorrelation of the {st.filter_shown(inp.method)}\n"
+                 f"{st.pass_words(inp.metadata, inp.tape_name, inp.epoch)}")
+    return fig, w
+
+
+plot_whiteness = _drawn(figure_whiteness)

@@ -42,6 +42,7 @@ class ReportInputs:
     truth: dict | None = None
     filter_series: dict | None = None
     notes: list = field(default_factory=list)
+    metadata: dict = field(default_factory=dict)   # the tape's header (spacecraft, scenario: the figures' titles)
 
 
 def config_for(tape, config_path=None, tape_path=None):
@@ -234,7 +235,8 @@ def gather(doc, tape, config, tape_name, labels_path=None, truth_path=None, filt
         solution=doc, tape_name=tape_name, epoch=doc["epoch"], method=str(doc["method"]),
         t_s=obs.t, residual_us=r_us, source=list(obs.source), slit=obs.slit, set_id=obs.set_id, rejected=rejected,
         sigma_us=sigma_us, pulse_t_s=np.asarray(tape.t)[idx], pulse_source=[sources[i] for i in idx],
-        pulse_slit=np.asarray(slits)[idx], pulse_set=np.asarray(tape.set_id)[idx], labels_from=where, truth=truth)
+        pulse_slit=np.asarray(slits)[idx], pulse_set=np.asarray(tape.set_id)[idx], labels_from=where, truth=truth,
+        metadata=dict(getattr(tape, "metadata", None) or {}))
     if is_filter(doc) and filter_series:
         inputs.filter_series = rerun_filter(doc, tape, config, truth)
         mean_file = (doc.get("consistency") or {}).get("nis_mean")

@@ -101,10 +101,9 @@ def _transit_lines(inp: ReportInputs, stats: dict) -> list:
                 if doc.get("rejected") else "") + "."]
     if doc.get("skipped"):
         lines.append("- left out of the fit: " + ", ".join(f"{k} {v}" for k, v in doc["skipped"].items()) + ".")
-    means = [r for r in fg.residual_means(inp) if r["n"] >= 5]
-    big = sorted((r for r in means if abs(r["mean_us"]) > 3 * r["standard_error_us"]),
-                 key=lambda r: -abs(r["mean_us"]) / r["standard_error_us"])
-    lines.append(f"- mean residuals beyond 3 standard errors (of {len(means)} source/slit groups with >= 5 transits; "
+    means, big = fg.significant_means(inp)      # the same test marks them in residual_means.png
+    lines.append(f"- mean residuals beyond {fg.SIGNIFICANT_K:g} standard errors (of {len(means)} source/slit groups "
+                 f"with >= {fg.SIGNIFICANT_MIN_N} transits; "
                  f"{0.0027 * len(means):.1f} expected by chance): " + (", ".join(
         f"{r['source']} slit {r['slit']} {r['mean_us']:+.1f} +- {r['standard_error_us']:.1f} us" for r in big[:10])
         if big else "none") + ".")

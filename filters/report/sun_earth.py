@@ -54,6 +54,7 @@ class SunEarthInputs:
     span_s: tuple
     truth: dict | None = None
     notes: list = field(default_factory=list)
+    metadata: dict = field(default_factory=dict)   # the tape's header (spacecraft, scenario: the figures' titles)
 
 
 def is_sun_earth(doc, config) -> bool:
@@ -104,7 +105,8 @@ def gather(doc, tape, config, tape_name, truth_path=None) -> SunEarthInputs:
     inp = SunEarthInputs(solution=doc, tape_name=tape_name, epoch=doc["epoch"], method=str(doc["method"]),
                          t_s=obs.t, kind=kinds, residual=residual, sigma=np.asarray(obs.sigma, dtype=float),
                          row=obs.row, set_id=obs.set_id, rejected=rejected, values=values,
-                         span_s=(float(t_all.min()), float(t_all.max())) if t_all.size else (0.0, 0.0), truth=truth)
+                         span_s=(float(t_all.min()), float(t_all.max())) if t_all.size else (0.0, 0.0), truth=truth,
+                         metadata=dict(getattr(tape, "metadata", None) or {}))
     edges = doc.get("earth_edges") or {}
     left = int(edges.get("grazing", 0)) + int(edges.get("ambiguous", 0))
     if left:
