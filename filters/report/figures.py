@@ -81,12 +81,24 @@ def _member(names, members) -> np.ndarray:
 
 
 def _save(fig, path):
+    """The figure as a PNG of exactly its size x :data:`FIGURE_DPI` pixels (no tight cropping: the
+    constrained layout keeps everything inside), quantised to 256 colours (a third of the bytes, no
+    visible change in line art) with the resolution in its pHYs chunk."""
+    import io
+
+    from PIL import Image
+
     from spintrack.models.atomic import atomic_write
 
+    buf = io.BytesIO()
     with st.house():
-        with atomic_write(path, mode="wb") as handle:
-            fig.savefig(handle, format="png", dpi=FIGURE_DPI)
+        fig.savefig(buf, format="png", dpi=FIGURE_DPI)
     _plt().close(fig)
+    buf.seek(0)
+    with Image.open(buf) as img:
+        small = img.convert("RGB").quantize(colors=256)
+    with atomic_write(path, mode="wb") as handle:
+        small.save(handle, format="PNG", optimize=True, dpi=(FIGURE_DPI, FIGURE_DPI))
 
 
 def _drawn(build):
@@ -509,8 +521,8 @@ def figure_nis(inp: ReportInputs):
         handles += h
         labels += lab
     fig.legend(handles, labels, loc="outside lower center", ncol=3, frameon=False, markerscale=3)
-    what = "Filter consistency: NIS" + (" and NEES against the truth" if has_nees else "")
-    fig.suptitle(f"{what} of the {st.filter_shown(inp.method)}\n"
+    what = "NIS" + (" and NEES against the truth" if has_nees else "")
+    fig.suptitle(f"Consistency of the {st.filter_shown(inp.method)}: {what}\n"
                  f"{st.pass_words(inp.metadata, inp.tape_name, inp.epoch)}")
     return fig, out
 

@@ -8,8 +8,9 @@ PNG ``spintrack report`` draws, and the names, colours, titles and units they sh
 * fonts: DejaVu Sans (matplotlib's own, with µ, ±, σ and °), 8 pt text, 9 pt titles;
 * :func:`star_label`: ``"Sirius (HIP 32349)"`` from ``data/catalog/star_names.csv``
   (:func:`spintrack.models.catalog.star_name`), ``"HIP 12345"`` for a star without a proper name;
-* :func:`star_colour`: a colour that is a function of the source's name alone (the HIP number for a
-  star), so a star has the same colour in every figure of every report, whatever else is in it;
+* :func:`star_colour`: a colour that is a function of the source alone (the HIP number for a star:
+  the named stars in the file's order, the others by a hash), so a star has the same colour in every
+  figure of every report, whatever else is in it;
 * :func:`title`: the figure's subject, then the spacecraft, the pass (the tape's scenario, else the
   tape's name), the epoch's date and day of year, and the method in words;
 * :func:`filter_shown`: which filter a consistency figure shows (the report re-runs the forward
@@ -19,7 +20,6 @@ PNG ``spintrack report`` draws, and the names, colours, titles and units they sh
 """
 from __future__ import annotations
 
-import colorsys
 import contextlib
 import re
 import zlib
@@ -76,15 +76,33 @@ def star_label(source) -> str:
     return f"{name} (HIP {hip})" if name else f"HIP {hip}"
 
 
+PALETTE = ("#1f77b4", "#d62728", "#2ca02c", "#ff7f0e", "#9467bd", "#17becf", "#8c564b", "#e377c2",
+           "#bcbd22", "#000075", "#800000", "#008080", "#f032e6", "#808000", "#e6b400", "#42a5f5")
+"""Sixteen colours that are told apart on white at print size, none grey (grey is noise)."""
+
+
+def _named_order() -> dict:
+    from spintrack.models.catalog import _star_names
+
+    return {hip: i for i, hip in enumerate(_star_names()[0])}
+
+
 def star_colour(source) -> tuple:
-    """An RGB colour that depends on the source alone: for a star its HIP number (a Weyl sequence of
-    hues, golden-ratio spaced, so neighbouring numbers differ; two lightness levels), for a named
-    source (a planet) the CRC-32 of its name. Saturated, never grey (grey is noise)."""
+    """An RGB colour that depends on the source alone, never on what else a figure holds: a star of
+    ``data/catalog/star_names.csv`` takes :data:`PALETTE` in the file's order (its first eleven, the
+    SCNS stars of the seed, get eleven different colours), any other star the palette entry of a
+    multiplicative hash of its HIP number (Knuth's 2654435761), a source without a HIP number
+    (a planet) that of the CRC-32 of its name."""
+    from matplotlib.colors import to_rgb
+
     hip = hip_number(source)
-    key = hip if hip is not None else zlib.crc32(str(source).encode("utf-8"))
-    hue = (key * 0.6180339887498949) % 1.0
-    light = (0.36, 0.50)[(key // 3) % 2]
-    return tuple(float(c) for c in colorsys.hls_to_rgb(hue, light, 0.78))
+    order = _named_order()
+    if hip is not None and hip in order:
+        index = order[hip]
+    else:
+        key = hip if hip is not None else zlib.crc32(str(source).encode("utf-8"))
+        index = ((key * 2654435761) % 2 ** 32) >> 28
+    return tuple(float(c) for c in to_rgb(PALETTE[index % len(PALETTE)]))
 
 
 def method_words(method: str) -> str:
