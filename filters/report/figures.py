@@ -134,7 +134,7 @@ def figure_residuals(inp: ReportInputs):
                 ax.plot(t_min[m], inp.residual_us[m], ".", ms=2.5, color=colour, label=label)
         rj = on & inp.rejected
         if rj.any():
-            ax.plot(t_min[rj], np.clip(inp.residual_us[rj], -lim, lim), "x", ms=3.5, mew=0.8, color="k",
+            ax.plot(t_min[rj], np.clip(inp.residual_us[rj], -0.95 * lim, 0.95 * lim), "x", ms=3.5, mew=0.8, color="k",
                     label="rejected (clipped to the axis)")
         ax.set_ylim(-lim, lim)
         ax.set_ylabel(f"slit {j}: O{st.MINUS}C ({st.US})")

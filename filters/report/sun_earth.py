@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from spintrack.filters.report import figures as fg
+from spintrack.filters.report import style as st
 
 KIND_ORDER = ("sun time", "sun amplitude", "earth horizon", "earth terminator")
 CAPTIONS = {"residuals": "Sun-spike and earth-edge residuals", "sky_track": "Angular momentum on the sky"}
@@ -137,35 +138,45 @@ def kind_statistics(inp: SunEarthInputs) -> list:
     return out
 
 
-def plot_residuals(inp: SunEarthInputs, path) -> None:
-    plt = fg._plt()
+def figure_residuals(inp: SunEarthInputs):
+    fg._plt()
     stats = kind_statistics(inp)
     vf = inp.solution.get("variance_factor") or 1.0
-    fig, axes = plt.subplots(max(len(stats), 1), 1, figsize=(9, 2.0 + 1.9 * len(stats)), sharex=True,
-                             squeeze=False)
+    fig, axes = st.new_figure(1.4 + 1.55 * max(len(stats), 1), max(len(stats), 1), 1, sharex=True, squeeze=False)
     t_h = inp.t_s / 3600.0
-    for st, ax in zip(stats, axes[:, 0]):
-        scale, unit = _scale(st["kind"])
-        on = np.array([k == st["kind"] for k in inp.kind], dtype=bool)
-        band = 3.0 * st["sigma"] * math.sqrt(vf)
+    for stt, ax in zip(stats, axes[:, 0]):
+        scale, unit = _scale(stt["kind"])
+        unit_txt = unit
+        on = np.array([k == stt["kind"] for k in inp.kind], dtype=bool)
+        band = 3.0 * stt["sigma"] * math.sqrt(vf)
         r = inp.residual * scale
         ax.axhspan(-band, band, color="0.92", zorder=0)
-        ax.axhline(0.0, color="0.2", lw=0.6)
+        ax.axhline(0.0, color="0.2", lw=0.5)
         use, rj = on & ~inp.rejected, on & inp.rejected
-        ax.plot(t_h[use], r[use], ".", ms=3, color="tab:orange" if st["kind"].startswith("sun") else "tab:blue")
+        ax.plot(t_h[use], r[use], ".", ms=2.5, color="#ee7733" if stt["kind"].startswith("sun") else "#4477aa",
+                label="used")
         lim = max(2.0 * band, float(np.percentile(np.abs(r[use]), 99.5)) * 1.2 if use.any() else band)
         if rj.any():
-            ax.plot(t_h[rj], np.clip(r[rj], -lim, lim), "x", ms=4, color="k", label="rejected (clipped)")
-            ax.legend(fontsize=7, loc="upper right")
+            ax.plot(t_h[rj], np.clip(r[rj], -0.95 * lim, 0.95 * lim), "x", ms=3.5, mew=0.8, color="k", label="rejected (clipped)")
         ax.set_ylim(-lim, lim)
-        ax.set_ylabel(f"{st['kind']}\nO-C ({unit})", fontsize=8)
-        rms = "-" if st["rms"] is None else f"{st['rms']:.4g}"
-        ax.text(0.005, 0.95, f"+-3 sigma = +-{band:.3g} {unit}; RMS {rms} {unit}, {st['n_used']} used of {st['n']}",
-                transform=ax.transAxes, va="top", fontsize=7)
+        ax.set_ylabel(f"{stt['kind']}\nO{st.MINUS}C ({unit_txt})", fontsize=7)
+        rms = "-" if stt["rms"] is None else f"{stt['rms']:.4g}"
+        ax.set_title(f"{st.PLUS_MINUS}3{st.SIGMA} = {st.pm(band, '.3g', unit_txt)}; RMS {rms} {unit_txt}, "
+                     f"{stt['n_used']} used of {stt['n']}", fontsize=7, loc="left")
     axes[-1, 0].set_xlabel("time after epoch (h)")
-    fig.suptitle(fg._title(inp, "Sun-spike and earth-edge residuals"), fontsize=10)
-    fig.subplots_adjust(top=0.9, hspace=0.1)
-    fg._save(fig, path)
+    if inp.rejected.any():
+        handles, labels = [], []
+        for ax in axes[:, 0]:
+            for h, lab in zip(*ax.get_legend_handles_labels()):
+                if lab == "rejected (clipped)" and lab not in labels:
+                    handles.append(h)
+                    labels.append(lab)
+        fig.legend(handles, labels, loc="outside lower center", frameon=False)
+    fig.suptitle(st.title(inp, "Sun-spike and earth-edge residuals"))
+    return fig, None
+
+
+plot_residuals = fg._drawn(figure_residuals)
 
 
 def axis_track(values: dict, t_s) -> np.ndarray:
@@ -175,47 +186,55 @@ def axis_track(values: dict, t_s) -> np.ndarray:
     return np.atleast_2d(ExplorerSpin.angular_momentum_axis(values, np.asarray(t_s, dtype=float)))
 
 
-def plot_sky_track(inp: SunEarthInputs, path) -> dict:
-    """The axis track in the tangent plane (deg) about the epoch axis; returns its RA/Dec at the epoch
-    and the arc it moves over the tape's span."""
+def figure_sky_track(inp: SunEarthInputs):
+    """The axis track in the tangent plane (deg) about the epoch axis; its statistics are the RA/Dec at
+    the epoch and the arc it moves over the tape's span."""
     from spintrack.models.frames import angular_separation_deg, axis_to_ra_dec
 
-    plt = fg._plt()
+    fg._plt()
     doc = inp.solution
     t = np.linspace(inp.span_s[0], inp.span_s[1], 200)
     track = axis_track(inp.values, t)
     p0 = axis_track(inp.values, [0.0])[0]
     xy = fg.tangent_plane_arcsec(track, p0) / fg.ARCSEC
-    fig, ax = plt.subplots(figsize=(6.5, 6))
-    ax.plot(xy[:, 0], xy[:, 1], "-", color="tab:red", lw=1.2, label="solution: p(t) over the tape")
+    fig, ax = st.new_figure(5.6)
+    red = "#cc3311"
+    ax.plot(xy[:, 0], xy[:, 1], "-", color=red, lw=1.1, label="solution: p(t) over the tape")
+    boxes = [(xy.min(axis=0), xy.max(axis=0))]
     sets = sorted({int(s) for s in inp.set_id})
     mids = [0.5 * (inp.t_s[inp.set_id == s].min() + inp.t_s[inp.set_id == s].max()) for s in sets]
     if mids:
         m = fg.tangent_plane_arcsec(axis_track(inp.values, mids), p0) / fg.ARCSEC
-        ax.plot(m[:, 0], m[:, 1], "o", ms=3, color="tab:red", label="data-set mid times")
-    ax.plot(0.0, 0.0, "*", color="tab:red", ms=11, label="epoch")
+        ax.plot(m[:, 0], m[:, 1], "o", ms=3, color=red, label="data-set mid times")
+    ax.plot(0.0, 0.0, "*", color=red, ms=9, label=f"epoch (1{st.SIGMA})")
     cov = fg._xi_cov(doc)
     if cov is not None:
         c = fg.tangent_covariance(inp.values["xi1_deg"], inp.values["xi2_deg"], cov, p0) / fg.ARCSEC ** 2
-        fg._ellipse(ax, (0.0, 0.0), c, "tab:red", lw=1.0)
+        boxes.append(fg._ellipse(ax, (0.0, 0.0), c, red, lw=1.0))
     if inp.truth is not None:
         tv = {**inp.values, **{k: float(v) for k, v in inp.truth["parameters"].items() if k in inp.values}}
         tt = fg.tangent_plane_arcsec(axis_track(tv, t), p0) / fg.ARCSEC
-        ax.plot(tt[:, 0], tt[:, 1], "--", color="k", lw=1.0, label="truth: p(t)")
-        ax.plot(*tt[np.argmin(np.abs(t))], "+", color="k", ms=12, mew=1.5)
+        ax.plot(tt[:, 0], tt[:, 1], "--", color="k", lw=0.9, label="truth: p(t)")
+        ax.plot(*tt[np.argmin(np.abs(t))], "+", color="k", ms=10, mew=1.3)
+        boxes.append((tt.min(axis=0), tt.max(axis=0)))
+    lo = np.min([b[0] for b in boxes], axis=0)
+    hi = np.max([b[1] for b in boxes], axis=0)
+    mid, half = 0.5 * (lo + hi), 0.5 * max(float((hi - lo).max()), 1e-4) * 1.12
+    ax.set_xlim(mid[0] - half, mid[0] + half)
+    ax.set_ylim(mid[1] - half, mid[1] + half)
+    ax.set_aspect("equal", adjustable="box")
     ra, dec = (float(v) for v in axis_to_ra_dec(p0))
     arc = float(angular_separation_deg(track[0], track[-1])) if len(track) > 1 else 0.0
-    ax.set_xlabel("east of the epoch axis (deg)")
-    ax.set_ylabel("north of the epoch axis (deg)")
-    ax.set_aspect("equal", adjustable="datalim")
-    ax.grid(alpha=0.3)
-    ax.text(0.01, 0.01, f"epoch axis RA {ra:.4f} deg, Dec {dec:.4f} deg; moves {arc:.3f} deg over the tape; "
-            "ellipse 1 sigma", transform=ax.transAxes, fontsize=7)
-    ax.legend(fontsize=8, loc="upper right")
-    ax.set_title(fg._title(inp, "Angular momentum on the sky"), fontsize=10)
-    fig.tight_layout()
-    fg._save(fig, path)
-    return {"ra_deg": ra, "dec_deg": dec, "arc_deg": arc, "sets": len(sets)}
+    ax.set_xlabel(f"east of the epoch axis ({st.DEGREE})\nepoch axis RA {ra:.4f}{st.DEGREE}, Dec {dec:.4f}{st.DEGREE}; "
+                  f"moves {arc:.3f}{st.DEGREE} over the tape; ellipse 1{st.SIGMA}")
+    ax.set_ylabel(f"north of the epoch axis ({st.DEGREE})")
+    ax.grid(alpha=0.3, lw=0.4)
+    fig.legend(loc="outside lower center", ncol=2, frameon=False)
+    fig.suptitle(st.title(inp, "Angular momentum on the sky"))
+    return fig, {"ra_deg": ra, "dec_deg": dec, "arc_deg": arc, "sets": len(sets)}
+
+
+plot_sky_track = fg._drawn(figure_sky_track)
 
 
 def summary_markdown(inp: SunEarthInputs, figures: dict, stats: dict) -> str:
