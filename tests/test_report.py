@@ -70,8 +70,8 @@ def _png_checks(path, width, height):
     return std, colours
 
 
-SIZES = {"residuals": (720, 600), "residual_means": (720, 384), "pulse_map": (720, 640), "sky_track": (520, 480),
-         "nis": (720, 520), "whiteness": (560, 304)}
+SIZES = {"residuals": (1300, 1240), "residual_means": (1300, 840), "pulse_map": (1300, 1480), "sky_track": (1300, 1120),
+         "nis": (1300, 1120), "whiteness": (1300, 680)}   # 6.5 in wide at 200 dpi (filters/report/style.py)
 
 
 def _check_report_dir(out, names):

@@ -80,7 +80,7 @@ def _member(names, members) -> np.ndarray:
     return np.array([n in keep for n in names], dtype=bool)
 
 
-def _save(fig, path):
+def _save(fig, path, close=True):
     """The figure as a PNG of exactly its size x :data:`FIGURE_DPI` pixels (no tight cropping: the
     constrained layout keeps everything inside), quantised to 256 colours (a third of the bytes, no
     visible change in line art) with the resolution in its pHYs chunk."""
@@ -93,7 +93,8 @@ def _save(fig, path):
     buf = io.BytesIO()
     with st.house():
         fig.savefig(buf, format="png", dpi=FIGURE_DPI)
-    _plt().close(fig)
+    if close:
+        _plt().close(fig)
     buf.seek(0)
     with Image.open(buf) as img:
         small = img.convert("RGB").quantize(colors=256)
@@ -103,11 +104,13 @@ def _save(fig, path):
 
 def _drawn(build):
     """``plot_X(inp, path)`` from ``figure_X(inp) -> (fig, stats)``: build in the house style, save, return stats."""
-    def plot(inp, path):
+    def plot(inp, path, keep=None):
         _plt()
         with st.house():
             fig, stats = build(inp)
-        _save(fig, path)
+        _save(fig, path, close=keep is None)
+        if keep is not None:          # the caller closes it (tests inspect the saved Figure)
+            keep[path.stem] = fig
         return stats
 
     plot.__name__ = build.__name__.replace("figure_", "plot_")

@@ -115,9 +115,7 @@ def method_words(method: str) -> str:
 def filter_shown(method: str) -> str:
     """The filter a re-run consistency figure shows: the forward pass of the solution's filter."""
     kind = str(method).split("+")[0].upper()
-    smoothed = "+" in str(method)
-    return f"forward {kind} pass" + (f" (the solution's {method_words(method)} smooths it afterwards)"
-                                       if smoothed else "")
+    return f"forward {kind} pass" + (" (before smoothing)" if "+" in str(method) else "")
 
 
 def pass_words(metadata: dict | None, tape_name: str, epoch: str) -> str:

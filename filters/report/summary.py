@@ -169,11 +169,12 @@ def summary_markdown(inp: ReportInputs, figures: dict, stats: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def build_report(inp: ReportInputs, out_dir, progress=None) -> dict:
+def build_report(inp: ReportInputs, out_dir, progress=None, keep_figures=None) -> dict:
     """Draw every figure that applies into ``out_dir`` and write ``report.md``
     (``progress(1)`` after each figure, if given); returns ``{"figures": {name: path}, "summary": path, "stats": {...}}``.
     The figures and report.md are one set of outputs (:func:`spintrack.models.atomic.one_set`): all of them
-    are written, or, if one fails, none. ``out_dir`` is created if missing (its parent must exist)."""
+    are written, or, if one fails, none. ``out_dir`` is created if missing (its parent must exist).
+    ``keep_figures``, a dict, receives the saved matplotlib Figures by name, left open for inspection."""
     from spintrack.models.atomic import atomic_write, one_set
 
     out = Path(out_dir)
@@ -182,7 +183,7 @@ def build_report(inp: ReportInputs, out_dir, progress=None) -> dict:
 
     def add(name, fn):
         path = out / f"{name}.png"
-        result = fn(inp, path)
+        result = fn(inp, path, keep=keep_figures)
         figures[name] = (path.name, FIGURE_CAPTIONS[name])
         if result is not None:
             stats[name] = result
