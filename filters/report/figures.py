@@ -414,11 +414,11 @@ def figure_sky_track(inp: ReportInputs):
     xy = tangent_plane_arcsec(vecs, centre) if pts else np.zeros((0, 2))
     boxes = [(xy[k], xy[k]) for k in range(len(pts))]
     for k, q in enumerate(pts):
-        col = cmap(0.85 * k / max(len(pts) - 1, 1))
+        col = cmap(0.75 * k / max(len(pts) - 1, 1))
         ax.plot(*xy[k], "o", color=col, ms=4, label="per-set axis (1" + st.SIGMA + ")" if k == 0 else None)
         if q["cov"] is not None:
             boxes.append(_ellipse(ax, xy[k], tangent_covariance(q["xi1"], q["xi2"], q["cov"], centre), col, lw=0.9))
-        ax.annotate(q["label"], xy[k], textcoords="offset points", xytext=(4, 4), fontsize=6.5, color=col)
+        ax.annotate(q["label"], xy[k], textcoords="offset points", xytext=(4, 4), fontsize=6.5, color="0.15")
     if len(pts) > 1:
         ax.plot(xy[:, 0], xy[:, 1], "-", color="0.6", lw=0.6, zorder=0)
     fs = inp.filter_series or {}
