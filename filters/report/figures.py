@@ -384,7 +384,7 @@ def _draw_filter_track(fig, ax, fs, centre):
     txy = tangent_plane_arcsec(tr, centre)
     t_min = fs["t_s"] / 60.0
     sc = ax.scatter(txy[:, 0], txy[:, 1], c=t_min, s=1.5, cmap="viridis", zorder=1, linewidths=0)
-    fig.colorbar(sc, ax=ax, shrink=0.8, label="filter posterior: time after epoch (min)")
+    fig.colorbar(sc, ax=ax, shrink=0.8, label="forward filter posterior: time after epoch (min)")
     n = len(txy)
     late = txy[n // 5:]
     lo, hi = late.min(axis=0), late.max(axis=0)
@@ -393,8 +393,9 @@ def _draw_filter_track(fig, ax, fs, centre):
         colour = sc.cmap(sc.norm(t_min[k]))
         e_lo, e_hi = _ellipse(ax, txy[k], tangent_covariance(a, b, fs["axis_cov_deg2"][k], centre), colour, lw=0.8)
         lo, hi = np.minimum(lo, e_lo), np.maximum(hi, e_hi)
-        ax.annotate(f"{t_min[k]:.1f} min", (e_hi[0], txy[k][1]), textcoords="offset points", xytext=(2, 0),
-                    ha="left", va="center", fontsize=6, color="0.15")
+        ax.annotate(f"{t_min[k]:.1f} min", (e_hi[0], txy[k][1]), textcoords="offset points", xytext=(-2, 0),
+                    ha="right", va="center", fontsize=6, color="0.1",      # inside the ellipse's box
+                    bbox={"boxstyle": "round,pad=0.15", "fc": "white", "ec": "none", "alpha": 0.75})
     outside = int(np.sum(np.any((txy < lo) | (txy > hi), axis=1)))
     return lo, hi, outside
 
