@@ -63,7 +63,8 @@ def _png_checks(path, width, height):
     assert img.shape[:2] == (height, width), f"{path.name}: {img.shape[1]}x{img.shape[0]}, expected {width}x{height}"
     rgb = img[..., :3]
     std = float(rgb.std())
-    colours = len(np.unique((rgb.reshape(-1, 3) * 31).round().astype(int), axis=0))
+    q = (rgb.reshape(-1, 3) * 31).round().astype(np.int64)
+    colours = len(np.unique(q[:, 0] * 1024 + q[:, 1] * 32 + q[:, 2]))     # distinct 5-bit RGB triples
     assert std > 0.05, f"{path.name} looks blank: pixel std {std:.3f}"
     assert colours > 40, f"{path.name}: only {colours} distinct colours (5-bit)"
     assert path.stat().st_size < 250_000, f"{path.name}: {path.stat().st_size} bytes"
