@@ -3,7 +3,7 @@ the functions), each titled with the tape, the method and the epoch, from a
 :class:`spintrack.filters.report.inputs.ReportInputs`:
 
 * :func:`plot_residuals` (``residuals.png``): post-fit transit-time residuals against time, one
-  colour per source, one panel per slit, with the +-3 sigma band (sigma the a-priori transit
+  colour per source (fixed per star), one panel per slit, with the ±3σ band (sigma the a-priori transit
   sigma scaled by the solution's variance factor); rejected transits as crosses;
 * :func:`plot_residual_means` (``residual_means.png``): per source and slit, the mean residual
   with its standard error (a timing shift such as the report's Sirius shift, Chapter 4, stands
@@ -20,7 +20,12 @@ the functions), each titled with the tape, the method and the epoch, from a
   :func:`plot_whiteness` (``whiteness.png``: the normalised-innovation autocorrelation with its
   95 % band).
 
-Each plot function returns the statistics the summary quotes (or None).
+Each ``figure_X(inp)`` builds the matplotlib Figure in the house style of
+:mod:`spintrack.filters.report.style` (6.5 in wide at 200 dpi, constrained layout, legends outside
+the axes, stars named and coloured by their HIP number, titles naming the spacecraft and pass) and
+returns it with the statistics the summary quotes (or None); ``plot_X(inp, path)`` saves it as a PNG
+and returns the statistics. The residual-means figure marks with a star the groups
+:func:`significant_means` finds, the test report.md lists them by.
 """
 from __future__ import annotations
 
