@@ -63,15 +63,16 @@ def _png_checks(path, width, height):
     assert img.shape[:2] == (height, width), f"{path.name}: {img.shape[1]}x{img.shape[0]}, expected {width}x{height}"
     rgb = img[..., :3]
     std = float(rgb.std())
-    colours = len(np.unique((rgb.reshape(-1, 3) * 31).round().astype(int), axis=0))
+    q = (rgb.reshape(-1, 3) * 31).round().astype(np.int64)
+    colours = len(np.unique(q[:, 0] * 1024 + q[:, 1] * 32 + q[:, 2]))     # distinct 5-bit RGB triples
     assert std > 0.05, f"{path.name} looks blank: pixel std {std:.3f}"
     assert colours > 40, f"{path.name}: only {colours} distinct colours (5-bit)"
     assert path.stat().st_size < 250_000, f"{path.name}: {path.stat().st_size} bytes"
     return std, colours
 
 
-SIZES = {"residuals": (720, 600), "residual_means": (720, 384), "pulse_map": (720, 640), "sky_track": (520, 480),
-         "nis": (720, 520), "whiteness": (560, 304)}
+SIZES = {"residuals": (1300, 1240), "residual_means": (1300, 840), "pulse_map": (1300, 1480), "sky_track": (1300, 1120),
+         "nis": (1300, 1120), "whiteness": (1300, 680)}   # 6.5 in wide at 200 dpi (filters/report/style.py)
 
 
 def _check_report_dir(out, names):

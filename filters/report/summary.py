@@ -101,10 +101,9 @@ def _transit_lines(inp: ReportInputs, stats: dict) -> list:
                 if doc.get("rejected") else "") + "."]
     if doc.get("skipped"):
         lines.append("- left out of the fit: " + ", ".join(f"{k} {v}" for k, v in doc["skipped"].items()) + ".")
-    means = [r for r in fg.residual_means(inp) if r["n"] >= 5]
-    big = sorted((r for r in means if abs(r["mean_us"]) > 3 * r["standard_error_us"]),
-                 key=lambda r: -abs(r["mean_us"]) / r["standard_error_us"])
-    lines.append(f"- mean residuals beyond 3 standard errors (of {len(means)} source/slit groups with >= 5 transits; "
+    means, big = fg.significant_means(inp)      # the same test marks them in residual_means.png
+    lines.append(f"- mean residuals beyond {fg.SIGNIFICANT_K:g} standard errors (of {len(means)} source/slit groups "
+                 f"with >= {fg.SIGNIFICANT_MIN_N} transits; "
                  f"{0.0027 * len(means):.1f} expected by chance): " + (", ".join(
         f"{r['source']} slit {r['slit']} {r['mean_us']:+.1f} +- {r['standard_error_us']:.1f} us" for r in big[:10])
         if big else "none") + ".")
@@ -170,11 +169,12 @@ def summary_markdown(inp: ReportInputs, figures: dict, stats: dict) -> str:
     return "\n".join(lines) + "\n"
 
 
-def build_report(inp: ReportInputs, out_dir, progress=None) -> dict:
+def build_report(inp: ReportInputs, out_dir, progress=None, keep_figures=None) -> dict:
     """Draw every figure that applies into ``out_dir`` and write ``report.md``
     (``progress(1)`` after each figure, if given); returns ``{"figures": {name: path}, "summary": path, "stats": {...}}``.
     The figures and report.md are one set of outputs (:func:`spintrack.models.atomic.one_set`): all of them
-    are written, or, if one fails, none. ``out_dir`` is created if missing (its parent must exist)."""
+    are written, or, if one fails, none. ``out_dir`` is created if missing (its parent must exist).
+    ``keep_figures``, a dict, receives the saved matplotlib Figures by name, left open for inspection."""
     from spintrack.models.atomic import atomic_write, one_set
 
     out = Path(out_dir)
@@ -183,7 +183,7 @@ def build_report(inp: ReportInputs, out_dir, progress=None) -> dict:
 
     def add(name, fn):
         path = out / f"{name}.png"
-        result = fn(inp, path)
+        result = fn(inp, path, keep=keep_figures)
         figures[name] = (path.name, FIGURE_CAPTIONS[name])
         if result is not None:
             stats[name] = result
