@@ -24,9 +24,12 @@ demo: install
 	mkdir -p build
 	$(VENV)/bin/spintrack demo --out build/demo
 
-# the docs' console transcripts (tests/test_docs_transcripts.py, about 2 minutes) run with `make docs`
+# the docs' console transcripts (tests/test_docs_transcripts.py, about 2 minutes) run with `make docs`.
+# The suite runs on TEST_WORKERS processes (pytest-xdist; a test file stays on one worker, so its
+# module-scoped simulations are made once); TEST_WORKERS=0 runs it in this process.
+TEST_WORKERS ?= auto
 test: install
-	$(PY) -m pytest -q -m "not transcripts"
+	$(PY) -m pytest -q -n $(TEST_WORKERS) --dist loadfile -m "not transcripts"
 
 # every one of EXTRA_PYTHONS is installed (pyenv), or a clear message and exit status 1
 check-pythons:

@@ -223,6 +223,10 @@ def test_report_writes_every_figure_and_the_summary_together(solved, tmp_path, c
     assert sorted(p.name for p in tmp_path.iterdir()) == ["r"]
 
 
+_DEFAULT_SIGINT_THEN_CLI = ("import runpy, signal, sys; signal.signal(signal.SIGINT, signal.SIG_DFL); "
+                            "sys.argv[0] = 'spintrack'; runpy.run_module('spintrack.filters.cli', run_name='__main__')")
+
+
 def _export_script(sol, out, n):
     return [sys.executable, "-m", "spintrack.filters.cli", "export", str(sol), "--aem", str(out / "big.aem"),
             "--covariance", str(out / "big.cov.json"), "--duration", str(n), "--step", "1"]
@@ -238,9 +242,10 @@ def test_a_killed_run_leaves_no_output_and_no_temporary_file(tmp_path, signum):
     out.mkdir()
     # 400,000 epochs (the AEM cap is 1e6): minutes of work even idle, so the signal always comes while it computes
     # a run started in the background by a non-interactive shell inherits SIGINT ignored (and then keeps it
-    # ignored, as nohup asks): the child gets the default disposition, as from a terminal
-    proc = subprocess.Popen(_export_script(sol, out, 400_000), stderr=subprocess.PIPE, text=True,
-                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    # ignored, as nohup asks): the child sets the default disposition first, as from a terminal
+    # (a preexec_fn would fork the multithreaded test process)
+    cmd = _export_script(sol, out, 400_000)
+    proc = subprocess.Popen([cmd[0], "-c", _DEFAULT_SIGINT_THEN_CLI] + cmd[3:], stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
     while not _temps(out) and time.time() < deadline and proc.poll() is None:
         time.sleep(0.05)
