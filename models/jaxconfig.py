@@ -12,6 +12,9 @@ test's subprocess) does not compile the sensor models again: a cold
 ``spintrack simulate explorer11`` falls from ~37 s to ~10 s on a loaded
 2-core machine. ``SPINTRACK_JAX_CACHE=0`` turns it off. jax keys the cache
 by its version and the exact computation, so a stale entry is never reused.
+Kernels that compile in less than ``SPINTRACK_JAX_CACHE_MIN_COMPILE_S`` seconds
+(default 0.2) are not kept; the test suite sets 0, so its parallel workers and
+the CLI subprocesses of its tests share every kernel one of them compiled.
 
 CPU kernels are dispatched synchronously (``jax_cpu_enable_async_dispatch`` off; see below).
 """
@@ -35,7 +38,8 @@ if os.environ.get("SPINTRACK_JAX_CACHE", "1") != "0":
         from spintrack.models.paths import cache_dir
 
         jax.config.update("jax_compilation_cache_dir", str(cache_dir() / "jax"))
-        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.2)
+        jax.config.update("jax_persistent_cache_min_compile_time_secs",
+                          float(os.environ.get("SPINTRACK_JAX_CACHE_MIN_COMPILE_S", "0.2")))
     except Exception:  # pragma: no cover - an unwritable home: compile every time, as before
         pass
 
