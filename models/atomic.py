@@ -163,6 +163,7 @@ class OutputSet:
         self._written = set()
         self._dirs = {}      # destination folder -> staging folder
         self.state = "open"
+        self.signum = None   # the signal that discarded the set, if one did
 
     # ------------------------------------------------------------ staging
     def __enter__(self):
@@ -261,6 +262,10 @@ class OutputSet:
 
     # ------------------------------------------------------------ ending
     def _check_open(self):
+        if self.signum is not None:
+            # a signal discarded the set and its Aborted was swallowed on the way up (raised inside a
+            # finaliser or a callback, where Python only prints it): the call is still being stopped
+            raise Aborted(self.signum)
         if self.state != "open":
             raise RuntimeError(f"this set of outputs is {self.state}")
 
@@ -350,9 +355,12 @@ def one_set():
     return contextlib.nullcontext(_ACTIVE[-1]) if _ACTIVE else OutputSet()
 
 
-def discard_all() -> None:
-    """Discard every open set (what the signal handler does first)."""
+def discard_all(signum: int | None = None) -> None:
+    """Discard every open set (what the signal handler does first, naming its signal: a set discarded by a
+    signal raises :class:`Aborted` again if it is used afterwards)."""
     for outputs in list(_ACTIVE):
+        if signum is not None and outputs.state == "open":
+            outputs.signum = signum
         outputs.discard()
 
 
@@ -368,7 +376,7 @@ def handle_signals():
         return
 
     def handler(signum, frame):
-        discard_all()
+        discard_all(signum)
         raise Aborted(signum)
 
     old = {}

@@ -147,6 +147,39 @@ def test_signal_discards_the_staged_outputs(tmp_path):
     assert signal.getsignal(signal.SIGTERM) is previous        # the handler is the caller's again
 
 
+@pytest.mark.filterwarnings("ignore::pytest.PytestUnraisableExceptionWarning")
+def test_a_signal_swallowed_on_the_way_up_still_stops_the_call(tmp_path, capsys, monkeypatch):
+    """A signal whose Aborted is lost (raised in a finaliser, where Python only prints it; seen on 3.10):
+    the next write to the discarded set raises Aborted again, and the CLI says "interrupted", exit 1."""
+    class Finalised:
+        def __del__(self):
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(1)        # the handler runs here; its Aborted cannot leave __del__
+
+    def command(args):
+        args.outputs.write_text(tmp_path / "a.txt", "a")
+        Finalised()              # collected at once: the signal arrives inside __del__
+        args.outputs.write_text(tmp_path / "b.txt", "b")
+        return 0
+
+    import spintrack.filters.cli.command as command_module
+
+    parser = command_module._parser()
+    real_parse = parser.parse_args
+
+    def parse(argv):
+        args = real_parse(["scenarios"])
+        args.func = command
+        return args
+
+    parser.parse_args = parse
+    monkeypatch.setattr(command_module, "_parser", lambda: parser)
+    assert main(["scenarios"]) == 1
+    err = capsys.readouterr().err
+    assert "interrupted (SIGINT); no output written" in err, err
+    assert _snapshot(tmp_path) == {}
+
+
 def test_stale_temporary_files_are_removed_by_the_next_run(tmp_path, capsys):
     """A killed run's staged file (its process gone) and an older version's ``.NAME.XXXXXXXX.tmp`` are removed
     when the same output is written again; a live process's staged file and other files stay."""

@@ -79,6 +79,13 @@ def main(argv=None) -> int:
         print("spintrack: interrupted; no output written", file=sys.stderr)
         return EXIT_FAILURE
     except Exception as exc:  # noqa: BLE001 - the last line of defence
+        signum = getattr(getattr(args, "outputs", None), "signum", None)
+        if signum is not None:    # a signal stopped the call; what failed afterwards is its consequence
+            import signal
+
+            how = "interrupted" if signum == signal.SIGINT else "terminated"
+            print(f"spintrack: {how} ({signal.Signals(signum).name}); no output written", file=sys.stderr)
+            return EXIT_FAILURE
         print(f"spintrack: internal error: {type(exc).__name__}: {exc}", file=sys.stderr)
         return EXIT_FAILURE
 
