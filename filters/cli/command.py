@@ -31,7 +31,16 @@ def _parser() -> argparse.ArgumentParser:
     sub.required = True
 
     # Every command lives in its own module, spintrack/filters/cli/<name>.py, with
-    # ``register(subparsers)`` (importing them must not import jax).
+    # ``register(subparsers)`` (importing them must not import jax). ``parser.commands`` keeps each
+    # command's parser, in order (argparse has no public accessor for them; cli/reference.py reads it).
+    parser.commands = {}
+    add_parser = sub.add_parser
+
+    def add_command(name, **kwargs):
+        parser.commands[name] = add_parser(name, **kwargs)
+        return parser.commands[name]
+
+    sub.add_parser = add_command
     for module in COMMANDS:
         module.register(sub)
     return parser

@@ -31,10 +31,9 @@ SUB_HELP_POSITION = 32
 
 
 def _subparsers(parser: argparse.ArgumentParser) -> dict:
-    for action in parser._actions:  # argparse has no public accessor for sub-commands
-        if isinstance(action, argparse._SubParsersAction):
-            return dict(action.choices)
-    return {}
+    """Every command's parser, in order (``commands``, which :func:`spintrack.filters.cli.command._parser`
+    records as the commands register)."""
+    return dict(parser.commands)
 
 
 def _help(parser: argparse.ArgumentParser, position: int) -> str:
