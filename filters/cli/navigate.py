@@ -412,7 +412,7 @@ def cmd_navigate(args) -> int:
         epoch = time_from_utc(epoch_iso)
     except Exception as exc:  # noqa: BLE001
         raise UsageError(f"--epoch: cannot read {epoch_iso!r} ({exc})") from None
-    cols = {k: [] for k in ("t", "tau", "slit", "att", "zeta", "day", "set")}
+    cols = {k: [] for k in ("t", "tau", "slit", "att", "zeta", "day", "set", "tape", "row")}
     per_tape = []
     for n_tape, (path, tape) in enumerate(zip(args.tapes, tapes)):
         if args.truth is not None:
@@ -429,6 +429,8 @@ def cmd_navigate(args) -> int:
             cols["zeta"].append(sensor.half_width_rad(att[ATTITUDE_KEYS.index("sigma_deg")]))
             cols["day"].append(tape.epoch[:10])
             cols["set"].append(n_tape * 100000 + sid)
+            cols["tape"].append(n_tape)
+            cols["row"].append(int(i))
         cols["t"].extend(t_tape)
         if t_tape:
             cols["tau"].extend(tdb_seconds_after(epoch, time_from_utc(tape.epoch, np.asarray(t_tape))))
@@ -448,6 +450,7 @@ def cmd_navigate(args) -> int:
              "arc_tdb_s": [0.0, float(np.max(obs.tau_s))]}
     if args.truth is None:
         extra["per_tape"] = per_tape
+    extra["egress_residuals"] = egress_residuals(sol, obs, cols["tape"], cols["row"])
     doc = orbit_document(sol, epoch_iso, extra=extra)
     write_text(args.out, json.dumps(doc, indent=1) + "\n")
     if not args.quiet:
@@ -465,6 +468,20 @@ def cmd_navigate(args) -> int:
         print(f"  v = {np.array2string(sol.state[3:6], precision=6)} km/s sigma {np.array2string(s[3:6], precision=6)}",
               file=sys.stderr)
     return EXIT_OK
+
+
+def egress_residuals(sol, obs, tape_index, row_index) -> dict:
+    """The optional ``egress_residuals`` block of ``spintrack-orbit/1`` (docs/formats.md): per Moon egress
+    the tape (index into ``tapes``) and its 0-based data row, the day, the slit, the data set on its tape,
+    the TDB seconds after the epoch and the post-fit residual (measured + correction - computed, us)
+    at the solution, with the a-priori timing sigma: what ``spintrack report`` draws."""
+    import numpy as np
+
+    res = np.asarray(sol.residuals_us, dtype=float)
+    return {"sigma_us": float(obs.sigma_us), "tape": [int(k) for k in tape_index], "row": [int(k) for k in row_index],
+            "day": [str(d) for d in obs.day], "slit": [int(s) for s in obs.slit],
+            "set": [int(k) % 100000 for k in obs.set_key], "tau_tdb_s": [float(t) for t in obs.tau_s],
+            "residual_us": [float(r) for r in res]}
 
 
 def orbit_document(sol, epoch_iso, extra=None) -> dict:

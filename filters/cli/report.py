@@ -11,7 +11,13 @@ tape names in its ``config`` metadata (simulated tapes do). Labels come from
 ``--labels``, ``--truth`` (which also adds the truth axis and NEES), else
 identification. A sun-earth (Explorer XI, ``explorer-spin``) solution gets the figures of
 :mod:`spintrack.filters.report.sun_earth` instead (spike and earth-edge residuals, the axis on the
-sky). Importing this module does not import jax or matplotlib.
+sky). An orbit (``spintrack-orbit/1``, ``spintrack navigate``) needs no tape::
+
+    spintrack report ORBIT.json --plots DIR [--truth TRUTH.json]
+
+and gets the figures of :mod:`spintrack.filters.report.orbit` (the Moon-egress residuals per slit and
+night, the position error or the sigma envelope along the arc in R/S/W, the RSW covariance ellipses
+at the epoch). Importing this module does not import jax or matplotlib.
 """
 from __future__ import annotations
 
@@ -26,12 +32,15 @@ def register(subparsers) -> None:
         description="Draw the figures of a solution (residuals per slit, mean residual per source and slit, "
                     "folded pulse map, spin-axis track, and for filters NIS/NEES and whiteness) into a directory "
                     "with report.md linking them.")
-    p.add_argument("solution", help="solution (spintrack-solution/1 JSON)")
-    p.add_argument("--tape", required=True, help="the tape the solution was computed from (spintrack-tape/1)")
+    p.add_argument("solution", help="solution (spintrack-solution/1 JSON), or an orbit (spintrack-orbit/1, "
+                                    "from spintrack navigate)")
+    p.add_argument("--tape", help="the tape the solution was computed from (spintrack-tape/1); required for "
+                                  "an attitude solution, not given for an orbit")
     p.add_argument("--plots", required=True, help="output directory for the PNG figures and report.md")
     p.add_argument("--config", help="configuration (TOML, or a bundled name); default: the one named in the tape's metadata")
     p.add_argument("--labels", help="per-row labels CSV (columns source,slit); default: identification")
-    p.add_argument("--truth", help="simulation truth (spintrack-truth/1): labels, truth axis and NEES")
+    p.add_argument("--truth", help="simulation truth (spintrack-truth/1): labels, truth axis and NEES; for an "
+                                   "orbit, a simulate-nav truth (its orbit block): the position error along the arc")
     p.add_argument("--no-filter-rerun", action="store_true",
                    help="filter solutions: skip re-running the filter for the per-update NIS series")
     p.add_argument("--quiet", action="store_true", help="nothing on standard error but errors")
@@ -49,6 +58,12 @@ def cmd_report(args) -> int:
 
     if args.labels and args.truth:
         raise UsageError("give --labels or --truth, not both")
+    from spintrack.models.errors import read_json
+
+    if args.solution != "-" and _format_of(read_json, args.solution) == "spintrack-orbit/1":
+        return _report_orbit(args)
+    if not args.tape:
+        raise UsageError("--tape is required for an attitude solution (only an orbit is reported without one)")
     doc = read_solution(args.solution)
     tape = read_tape(args.tape)
     config = report_inputs.config_for(tape, args.config, tape_path=args.tape)
@@ -76,6 +91,42 @@ def cmd_report(args) -> int:
     with stage("report: figures", total=6 if inputs.filter_series is not None else 4, quiet=args.quiet) as advance:
         # into the call's staging folder: DIR gets the figures and report.md together when the call succeeds
         result = build_report(inputs, output_folder(args, "plots"), progress=advance)
+    if not args.quiet:
+        names = ", ".join(p.name for p in result["figures"].values())
+        print(f"spintrack: report: {len(result['figures'])} figures ({names}) and "
+              f"{Path(args.plots) / result['summary'].name}", file=sys.stderr)
+    return EXIT_OK
+
+
+def _format_of(read_json, path):
+    """The document's ``format`` (None when it is not a JSON object: the solution reader then says why)."""
+    from pathlib import Path
+
+    from spintrack.models.errors import InputError
+
+    try:
+        doc = read_json(Path(path))
+    except InputError:
+        return None
+    return doc.get("format") if isinstance(doc, dict) else None
+
+
+def _report_orbit(args) -> int:
+    """``spintrack report ORBIT.json --plots DIR [--truth TRUTH]``: :mod:`spintrack.filters.report.orbit`."""
+    from pathlib import Path
+
+    from spintrack.filters.cli.progress import stage
+    from spintrack.filters.io.orbit_solution import OrbitSolution
+    from spintrack.filters.report import orbit as orbit_report
+
+    for name in ("tape", "labels", "config"):
+        if getattr(args, name):
+            raise UsageError(f"--{name} does not apply to an orbit solution (spintrack-orbit/1)")
+    doc = OrbitSolution.read(args.solution).to_json()
+    with stage("report: orbit arc and covariance" + (" with the truth" if args.truth else ""), quiet=args.quiet):
+        inputs = orbit_report.gather(doc, Path(args.solution).name, truth_path=args.truth, path=args.solution)
+    with stage("report: figures", total=orbit_report.figure_count(doc), quiet=args.quiet) as advance:
+        result = orbit_report.build_report(inputs, output_folder(args, "plots"), progress=advance)
     if not args.quiet:
         names = ", ".join(p.name for p in result["figures"].values())
         print(f"spintrack: report: {len(result['figures'])} figures ({names}) and "

@@ -77,12 +77,52 @@ def _check_extensions(path, doc) -> None:
     for k in ("method", "reason", "force_model"):
         if k in doc:
             check.string(path, k, doc[k])
+    if "egress_residuals" in doc:
+        _check_egress_residuals(path, doc["egress_residuals"])
     if "corrections_us" in doc:
         for i, e in enumerate(check.sequence(path, "corrections_us", doc["corrections_us"])):
             check.mapping(path, f"corrections_us[{i}]", e)
             for k in ("value", "sigma"):
                 if k in e:
                     check.number(path, f"corrections_us[{i}].{k}", e[k], allow_none=True)
+
+
+EGRESS_REQUIRED = ("tau_tdb_s", "slit", "residual_us")
+EGRESS_COLUMNS = EGRESS_REQUIRED + ("day", "set", "tape", "row")
+
+
+def _check_egress_residuals(path, block) -> None:
+    """``egress_residuals`` (optional; navigate writes it since issue 18): columns of equal length,
+    ``tau_tdb_s`` and ``residual_us`` finite numbers, ``slit`` 1-3, ``day`` strings, ``set``, ``tape``
+    and ``row`` integers >= 0, ``sigma_us`` a number > 0."""
+    key = "egress_residuals"
+    b = check.mapping(path, key, block)
+    missing = [k for k in EGRESS_REQUIRED if k not in b]
+    if missing:
+        raise InputError(path, None, f"{key} lacks {', '.join(missing)}")
+    if "sigma_us" in b:
+        check.number(path, f"{key}.sigma_us", b["sigma_us"], 0.0, unit=" us")
+        if b["sigma_us"] == 0:
+            raise InputError(path, None, f"{key}.sigma_us must be > 0, got 0")
+    n = len(check.sequence(path, f"{key}.tau_tdb_s", b["tau_tdb_s"]))
+    for k in EGRESS_COLUMNS:
+        if k not in b:
+            continue
+        col = check.sequence(path, f"{key}.{k}", b[k])
+        if len(col) != n:
+            raise InputError(path, None, f"{key}.{k} has {len(col)} entries, {key}.tau_tdb_s {n}")
+        for i, v in enumerate(col):
+            name = f"{key}.{k}[{i}]"
+            if k in ("tau_tdb_s", "residual_us"):
+                check.number(path, name, v)
+            elif k == "slit":
+                check.integer(path, name, v, 1)
+                if v > 3:
+                    raise InputError(path, None, f"{name} must be 1, 2 or 3, got {v}")
+            elif k == "day":
+                check.string(path, name, v)
+            else:
+                check.integer(path, name, v)
 
 
 @dataclass(frozen=True)
