@@ -112,3 +112,21 @@ def test_orbit_files_round_trip_through_the_typed_reader(arc):
         assert orbit.state_vector().tolist() == [doc["values"][i] for i in idx]
         assert orbit.state_vector()[:3].tolist() == doc["state"]["r_km"]
         assert np.array_equal(orbit.state_covariance(), np.array(doc["covariance"])[np.ix_(idx, idx)])
+
+
+def test_orbit_files_carry_the_egress_residuals(arc):
+    """issue 18: navigate's optional ``egress_residuals`` block: one entry per used Moon egress, each pointing
+    at a tape row the truth labels a Moon pulse on the same slit; its RMS is the file's rms_residual_us and
+    its chi-square over the degrees of freedom (n - 6) is the file's variance_factor."""
+    _, tapes, truths, _, stars, truth = arc
+    for doc in (stars, truth):
+        res = doc["egress_residuals"]
+        r = np.array(res["residual_us"])
+        assert r.size == doc["n_used"] == len(res["slit"]) == len(res["row"])
+        assert np.sqrt(np.mean(r ** 2)) == pytest.approx(doc["rms_residual_us"], rel=1e-12)
+        assert np.sum((r / res["sigma_us"]) ** 2) / (r.size - 6) == pytest.approx(doc["variance_factor"], rel=1e-9)
+        rows = [json.load(open(t))["rows"] for t in truths]
+        for k, i, s, d in zip(res["tape"], res["row"], res["slit"], res["day"]):
+            assert rows[k][i]["source"] == "Moon" and rows[k][i]["slit"] == s, (k, i)
+            assert tapes[k].endswith(f"moon-{d}.csv")
+        assert 0.0 <= min(res["tau_tdb_s"]) and max(res["tau_tdb_s"]) == pytest.approx(doc["arc_tdb_s"][1])

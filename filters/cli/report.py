@@ -31,7 +31,9 @@ def register(subparsers) -> None:
         "report", help="residual, pulse-map, sky-track and consistency plots (PNG) with a Markdown summary",
         description="Draw the figures of a solution (residuals per slit, mean residual per source and slit, "
                     "folded pulse map, spin-axis track, and for filters NIS/NEES and whiteness) into a directory "
-                    "with report.md linking them.")
+                    "with report.md linking them. An orbit (spintrack-orbit/1) needs no tape: Moon-egress "
+                    "residuals per slit and night, position error or sigma envelope along the arc (R/S/W), RSW "
+                    "covariance ellipses at the epoch.")
     p.add_argument("solution", help="solution (spintrack-solution/1 JSON), or an orbit (spintrack-orbit/1, "
                                     "from spintrack navigate)")
     p.add_argument("--tape", help="the tape the solution was computed from (spintrack-tape/1); required for "

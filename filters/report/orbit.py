@@ -254,36 +254,45 @@ def _night_colours(days) -> dict:
 
 
 def figure_egress_residuals(inp: OrbitInputs):
+    """One row per slit, one column per night (its own time range: the nights are a day apart and a few
+    hours long), one colour per night; each panel states its count, mean and RMS."""
     fg._plt()
     res = inp.residuals
     slits = [s for s in (1, 2, 3) if (res["slit"] == s).any()]
-    fig, axes = st.new_figure(1.3 + 1.6 * len(slits), len(slits), 1, sharex=True, squeeze=False)
-    band = 3.0 * band_sigma_us(inp)
     colours = _night_colours(res["day"])
+    nights = list(colours)
+    fig, axes = st.new_figure(1.3 + 1.5 * len(slits), len(slits), len(nights), sharey=True, sharex="col",
+                              squeeze=False)
+    band = 3.0 * band_sigma_us(inp)
     day = np.asarray(res["day"])
-    t_d = res["tau_s"] / 86400.0
-    table = residual_table(inp)
-    for s, ax in zip(slits, axes[:, 0]):
-        ax.axhspan(-band, band, color="0.92", zorder=0)
-        ax.axhline(0.0, color="0.2", lw=0.5)
-        for d, c in colours.items():
-            on = (res["slit"] == s) & (day == d)
-            if on.any():
-                ax.plot(t_d[on], res["residual_us"][on], ".", ms=2.5, color=c, label=d if s == slits[0] else None)
-        on = res["slit"] == s
-        r = res["residual_us"][on]
-        lim = max(1.3 * band, 1.15 * float(np.max(np.abs(r))))
-        ax.set_ylim(-lim, lim)
-        ax.set_ylabel(f"slit {s}\nO{st.MINUS}C ({st.US})")
-        per = [e for e in table if e["slit"] == s and e["night"] != "all"]
-        ax.set_title("; ".join(f"{e['night']}: RMS {e['rms_us']:.2f}, mean {e['mean_us']:+.2f} ({e['n']})"
-                               for e in per) + f" {st.US}", fontsize=7, loc="left")
-        ax.grid(alpha=0.3, lw=0.4)
-    axes[-1, 0].set_xlabel(f"TDB days after the epoch; band {st.PLUS_MINUS}3{st.SIGMA} = {st.pm(band, '.2f')}")
-    fig.legend(loc="outside lower center", ncol=min(len(colours), 5), frameon=False, title="night",
-               markerscale=3)
+    t_h = res["tau_s"] / 3600.0
+    stats = {(e["night"], e["slit"]): e for e in residual_table(inp)}
+    lim = max(1.3 * band, 1.15 * float(np.max(np.abs(res["residual_us"]))))
+    for c, night in enumerate(nights):
+        in_night = day == night
+        lo, hi = float(t_h[in_night].min()), float(t_h[in_night].max())
+        pad = max(0.05 * (hi - lo), 0.05)
+        for r, s in enumerate(slits):
+            ax = axes[r, c]
+            ax.axhspan(-band, band, color="0.92", zorder=0)
+            ax.axhline(0.0, color="0.2", lw=0.5)
+            on = in_night & (res["slit"] == s)
+            ax.plot(t_h[on], res["residual_us"][on], ".", ms=2.5, color=colours[night])
+            e = stats.get((night, s))
+            if e is not None:
+                ax.text(0.02, 0.97, f"n {e['n']}, mean {e['mean_us']:+.2f}\nRMS {e['rms_us']:.2f} {st.US}",
+                        transform=ax.transAxes, va="top", ha="left", fontsize=6)
+            ax.set_xlim(lo - pad, hi + pad)
+            ax.set_ylim(-lim, lim)
+            ax.grid(alpha=0.3, lw=0.4)
+            if c == 0:
+                ax.set_ylabel(f"slit {s}\nO{st.MINUS}C ({st.US})")
+        axes[0, c].set_title(night, fontsize=7)
+        axes[-1, c].tick_params(axis="x", labelsize=6)
+    fig.supxlabel(f"TDB hours after the epoch; grey band {st.PLUS_MINUS}3{st.SIGMA} = {st.pm(band, '.2f')}",
+                  fontsize=8)
     fig.suptitle(st.title(inp, CAPTIONS["egress_residuals"]))
-    return fig, {"band_us": band, "table": table}
+    return fig, {"band_us": band, "table": residual_table(inp)}
 
 
 plot_egress_residuals = fg._drawn(figure_egress_residuals)
