@@ -77,6 +77,7 @@ def reports(tmp_path_factory):
                  "--quiet"]) == 0
     assert main(["report", str(out / "old.json"), "--plots", str(out / "old"), "--truth", str(out / "truth.json"),
                  "--quiet"]) == 0
+    assert main(["report", str(out / "new.json"), "--plots", str(out / "bare"), "--quiet"]) == 0
     return out, new, old
 
 
@@ -147,6 +148,20 @@ def test_envelope_of_a_rank_one_covariance_is_the_propagated_error(reports):
         err = np.array([float(v) for v in r[4:7]])
         assert np.allclose(sig, np.abs(err), rtol=1e-3, atol=1e-3), r
     assert np.linalg.norm([float(v) for v in rows[-1][4:7]]) > 3 * np.linalg.norm(old["values"][:3] - X_TRUE[:3])
+
+
+def test_without_truth_the_envelope_alone(reports):
+    """Without --truth: the same 1-sigma along the arc as with it (the covariance does not depend on the
+    truth), no error columns, no truth section; the figures are there."""
+    out, *_ = reports
+    md = (out / "bare" / "report.md").read_text()
+    assert "Against the truth" not in md and "estimate minus the truth" not in md
+    bare = _table(md, "| TDB s after the epoch |")
+    full = _table((out / "new" / "report.md").read_text(), "| TDB s after the epoch |")
+    assert [len(r) for r in bare] == [4] * 3
+    assert [r[:4] for r in full] == bare
+    for f in ("egress_residuals", "position_error", "covariance_ellipses"):
+        assert (out / "bare" / f"{f}.png").stat().st_size > 10000
 
 
 def test_residual_table_per_night_and_slit(reports):

@@ -11,8 +11,8 @@ The covariance is the file's (the a-priori timing sigma, not scaled by the varia
 
 :func:`build_report` draws
 
-* ``egress_residuals.png``: the post-fit Moon-egress residuals (µs) against time, one panel per
-  slit, one colour per night, with the ±3σ band (the a-priori timing sigma scaled by the square root
+* ``egress_residuals.png``: the post-fit Moon-egress residuals (µs) against time, a row of panels per
+  slit and a column per night, with the ±3σ band (the a-priori timing sigma scaled by the square root
   of the variance factor), from the file's optional ``egress_residuals`` block (navigate writes it;
   an older file without it gets no residual figure and a note in report.md);
 * ``position_error.png``: the position error estimate − truth along the arc in R, S, W (km) inside
