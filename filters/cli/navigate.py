@@ -46,7 +46,7 @@ from __future__ import annotations
 import json
 import sys
 
-from spintrack.filters.cli.common import EXIT_OK, UsageError, output_folder
+from spintrack.filters.cli.common import EXIT_FAILURE, EXIT_OK, UsageError, output_folder
 
 ORBIT_FORMAT = "spintrack-orbit/1"
 
@@ -70,7 +70,22 @@ def register(subparsers) -> None:
     p.add_argument("--correction-apriori-us", type=float, help="a-priori sigma of the corrections (us)")
     p.add_argument("--arc-extension", action="store_true", help="add the days one at a time (long gaps)")
     p.add_argument("--sigma-us", type=float, default=5.0, help="timing sigma of a Moon egress (default 5 us)")
-    p.add_argument("--quiet", action="store_true", help="no summary on standard error")
+    p.add_argument("--reject-k", type=float, default=MOON_REJECT_K,
+                   help=f"reject Moon egresses beyond K x rms and re-solve, up to {MOON_REJECT_PASSES} passes "
+                        f"(default {MOON_REJECT_K:g}; 0: keep all)")
+    p.add_argument("--axis-apriori-deg", type=float, default=AXIS_APRIORI_DEG,
+                   help=f"reject a data set whose solved spin axis is farther than this from the [apriori] axis "
+                        f"(default {AXIS_APRIORI_DEG:g} deg)")
+    p.add_argument("--axis-consensus-deg", type=float, default=AXIS_CONSENSUS_DEG,
+                   help=f"reject a data set whose spin axis is farther than this from the median axis of its "
+                        f"tape's sets (default {AXIS_CONSENSUS_DEG:g} deg)")
+    p.add_argument("--alpha", type=float, default=CHI2_ALPHA,
+                   help=f"chi-square level: a set whose variance factor exceeds its 1-alpha quantile is rejected; "
+                        f"an orbit variance factor outside its two-sided interval is a warning (default {CHI2_ALPHA:g})")
+    p.add_argument("--max-iterations", type=int, default=30,
+                   help="differential-correction iterations before the run stops as not converged (exit 1; "
+                        "default 30)")
+    p.add_argument("--quiet", action="store_true", help="no summary on standard error (warnings are still printed)")
     p.set_defaults(func=cmd_navigate, paths=(("tapes", "config", "truth"), ("out",)))
 
     p = subparsers.add_parser(
@@ -218,7 +233,7 @@ def cmd_simulate_nav(args) -> int:
 
     from spintrack.models.atomic import write_text
     from spintrack.filters.cli.common import EXIT_OK as ok
-    from spintrack.filters.io.tape import TAPE_FORMAT, Tape, format_tape
+    from spintrack.filters.io.tape import format_tape
     from spintrack.models.orbit.simulate_nav import (ARC_1968, SLIT_DAY270, TABLE_4_IX_US, NavScenario, simulate_moon_navigation)
 
     biases = None
@@ -236,7 +251,37 @@ def cmd_simulate_nav(args) -> int:
     out = output_folder(args, "out")      # the call's staging folder: DIR gets every file when the call succeeds
     outputs = []
     n_star = 0
+    for date, tape, truth, n in moon_tapes(sim, scenario, stars, args.seed, args.sigma_us,
+                                           args.noise_rate if args.stars else None):
+        n_star += n
+        outputs.append((out / f"moon-{date}.csv", format_tape(tape)))
+        outputs.append((out / f"moon-{date}.truth.json", json.dumps(truth, indent=1) + "\n"))
+    if args.stars:
+        outputs.append((out / "nav-config.toml", NAV_CONFIG.format(sigma_us=30.0, **SLIT_DAY270)))
+    for path, text in outputs:
+        write_text(path, text)
+    if not args.quiet:
+        extra = f", {n_star} star pulses" if args.stars else ""
+        print(f"simulate-nav: {len(sim)} Moon egress transits{extra} on {len(sim.tape_epoch)} days -> {args.out}/",
+              file=sys.stderr)
+    return ok
+
+
+def moon_tapes(sim, scenario, stars, seed, sigma_us, noise_rate=None) -> list:
+    """The ``spintrack-tape/1`` and ``spintrack-truth/1`` of each day of a
+    :class:`spintrack.models.orbit.simulate_nav.NavSimulation`: ``[(date, Tape, truth dict, n_star)]``.
+
+    ``stars``: :func:`star_pulses` (``{}``: Moon pulses only); ``noise_rate``: recorded in the truth
+    when the tapes hold star pulses (None: they do not).  ``simulate-nav`` writes these; a test may
+    change ``stars`` (another attitude's pulses for one set) before calling it.
+    """
+    import numpy as np
+
+    from spintrack.filters.io.tape import TAPE_FORMAT, Tape
+
+    out_tapes = []
     for date, epoch in sim.tape_epoch.items():
+        n_star = 0
         rows = np.nonzero(sim.date == date)[0]
         keys = sorted(set(int(k) for k in sim.set_key[rows]) | {k for k in stars if k in sim.attitude_true
                                                                   and set_windows(scenario)[k][0] == date})
@@ -264,26 +309,17 @@ def cmd_simulate_nav(args) -> int:
                     kind=np.array(["pulse"] * n), width=np.asarray(col["width"], dtype=float),
                     amplitude=np.full(n, np.nan))
         truth = {"format": "spintrack-truth/1", "scenario": "moon-navigation-1968", "epoch": epoch, "frame": "ICRF",
-                 "model": "fixed-axis", "seed": int(args.seed), "moon_sigma_us": args.sigma_us,
+                 "model": "fixed-axis", "seed": int(seed), "moon_sigma_us": sigma_us,
                  "set_attitudes": [{"set": local[k], **sim.attitude_true[k]} for k in keys],
                  "orbit": {"epoch": sim.orbit_epoch_utc, "frame": "GCRS", "time_scale": "TDB",
                            "r_km": sim.truth_state[:3].tolist(), "v_km_s": sim.truth_state[3:].tolist()},
                  "rows": [{"source": src, "slit": int(sl), "t_true": (None if not np.isfinite(tt) else float(tt))}
                           for src, sl, tt in zip(col["source"], col["slit"], col["t_true"])]}
-        if args.stars:
+        if noise_rate is not None:
             truth["transit_sigma_us"] = 30.0
-            truth["noise_rate_hz"] = args.noise_rate
-        outputs.append((out / f"moon-{date}.csv", format_tape(tape)))
-        outputs.append((out / f"moon-{date}.truth.json", json.dumps(truth, indent=1) + "\n"))
-    if args.stars:
-        outputs.append((out / "nav-config.toml", NAV_CONFIG.format(sigma_us=30.0, **SLIT_DAY270)))
-    for path, text in outputs:
-        write_text(path, text)
-    if not args.quiet:
-        extra = f", {n_star} star pulses" if args.stars else ""
-        print(f"simulate-nav: {len(sim)} Moon egress transits{extra} on {len(sim.tape_epoch)} days -> {args.out}/",
-              file=sys.stderr)
-    return ok
+            truth["noise_rate_hz"] = noise_rate
+        out_tapes.append((date, tape, truth, n_star))
+    return out_tapes
 
 
 def _moon_rows_from_truth(path, tape, tpath, sensor):
@@ -312,43 +348,134 @@ def _moon_rows_from_truth(path, tape, tpath, sensor):
     return rows, {"attitude_from": "truth", "labels_from": "truth"}
 
 
-def _moon_rows_from_tape(path, tape, config):
-    """Moon egress rows of one tape: identification labels, per-set batch attitudes from the stars."""
+# Acceptance of a data set's attitude solution (docs/probe-navigation.md, "Which data sets are used").
+AXIS_APRIORI_DEG = 3.0      # largest angle between a set's spin axis and the configured [apriori] axis
+AXIS_CONSENSUS_DEG = 0.5    # largest angle between a set's axis and the median axis of its tape's sets
+CHI2_ALPHA = 1e-3           # a set's chi-square test, and the orbit's variance-factor interval
+MOON_REJECT_K = 3.0         # Moon egresses beyond k x RMS are rejected and the orbit re-solved
+MOON_REJECT_PASSES = 3
+
+
+class TapeUnusable(Exception):
+    """A tape navigate cannot use (its identification failed, or none of its data sets passed): the
+    tape is skipped with a warning while another tape is usable."""
+
+
+def _axis_sep_deg(a, b) -> float:
+    import numpy as np
+
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    return float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1.0, 1.0))))
+
+
+def set_variance_test(sol, alpha: float):
+    """``(variance factor, p)``: the upper-tail chi-square probability of a set's post-fit
+    ``variance_factor x dof`` with ``dof = n_used - rank`` (scipy.stats.chi2); ``p < alpha``: the residuals
+    are far above the configured timing sigma (a wrong identification fits badly)."""
+    from scipy.stats import chi2
+
+    dof = max(int(sol.n_used) - int(sol.rank["rank"]), 1)
+    vf = float(sol.variance_factor)
+    return vf, float(chi2.sf(vf * dof, dof))
+
+
+def variance_factor_interval(dof: int, alpha: float):
+    """The two-sided ``1 - alpha`` interval of a variance factor ``chi^2 / dof`` with ``dof`` degrees of
+    freedom: ``(chi2.ppf(alpha/2, dof) / dof, chi2.ppf(1 - alpha/2, dof) / dof)``."""
+    from scipy.stats import chi2
+
+    dof = max(int(dof), 1)
+    return float(chi2.ppf(alpha / 2.0, dof) / dof), float(chi2.ppf(1.0 - alpha / 2.0, dof) / dof)
+
+
+def check_set_attitudes(entries, apriori_axis, axis_apriori_deg=AXIS_APRIORI_DEG,
+                        axis_consensus_deg=AXIS_CONSENSUS_DEG) -> None:
+    """Reject, in place, the solved sets of one tape whose spin axis is more than ``axis_apriori_deg``
+    from ``apriori_axis`` (None: no such test) or more than ``axis_consensus_deg`` from its
+    neighbours' consensus: the component-wise median of the axes of the tape's sets that passed the
+    a-priori test (with three or more sets, a minority of wrong sets does not move it; with two that
+    disagree, neither can be trusted and both go; one set alone has no neighbours).  ``entries``: dicts with ``"status"`` and, when solved,
+    ``"_axis"``; a rejected entry gets ``status = "rejected"`` and its ``reason``."""
+    import numpy as np
+
+    ok = [e for e in entries if e["status"] == "solved"]
+    for e in ok:
+        if apriori_axis is not None:
+            e["apriori_sep_deg"] = _axis_sep_deg(e["_axis"], apriori_axis)
+            if e["apriori_sep_deg"] > axis_apriori_deg:
+                e["status"], e["reason"] = "rejected", (f"spin axis {e['apriori_sep_deg']:.2f} deg from the a-priori "
+                                                        f"axis (limit {axis_apriori_deg:g} deg)")
+    ok = [e for e in ok if e["status"] == "solved"]
+    if len(ok) < 2:
+        return
+    med = None if len(ok) == 2 else np.median(np.array([o["_axis"] for o in ok]), axis=0)
+    for e in ok:
+        ref = [o for o in ok if o is not e][0]["_axis"] if med is None else med
+        e["consensus_sep_deg"] = _axis_sep_deg(e["_axis"], ref)
+    for e in ok:
+        if e["consensus_sep_deg"] > axis_consensus_deg:
+            what = "the other set's axis" if len(ok) == 2 else f"the median axis of the tape's {len(ok)} sets"
+            e["status"], e["reason"] = "rejected", (f"spin axis {e['consensus_sep_deg']:.2f} deg from {what} "
+                                                    f"(limit {axis_consensus_deg:g} deg)")
+
+
+def _moon_rows_from_tape(path, tape, config, checks=None):
+    """Moon egress rows of one tape: identification labels, per-set batch attitudes from the stars,
+    kept only for the sets whose solution passes the checks (``checks``: dict of axis_apriori_deg,
+    axis_consensus_deg, alpha; :func:`check_set_attitudes`, :func:`set_variance_test`).
+
+    Raises :class:`TapeUnusable` when the tape's identification fails or none of its sets passes."""
     import numpy as np
 
     from spintrack.filters.estimation import batch, observations, parameters
+    from spintrack.filters.identify.pipeline import _apriori_axis, identify_tape
     from spintrack.filters.identify.starting_values import starting_values
-    from spintrack.models.errors import InputError
-    from spintrack.filters.identify.pipeline import identify_tape
     from spintrack.models.attitude import FixedAxis
+    from spintrack.models.errors import InputError
+    from spintrack.models.frames import axis_to_ra_dec
     from spintrack.models.orbit.measurements import ATTITUDE_KEYS
 
-    ident = identify_tape(tape, config)
-    if not ident.identified:
-        raise InputError(path, None, f"identification failed: {ident.reason or ident.status}")
+    checks = checks or {}
+    alpha = float(checks.get("alpha", CHI2_ALPHA))
     free = list(config.solve.free)
     unknown = [f for f in free if f not in parameters.model_parameters(FixedAxis)]
     if unknown:
         raise InputError(config.path, None, f"[solve] free: unknown parameter(s) {', '.join(unknown)}")
+    ident = identify_tape(tape, config)
+    if not ident.identified:
+        raise TapeUnusable(f"identification failed: {ident.reason or ident.status}")
     obs = observations.observations_from_labels(tape, ident.source, ident.slit, config, frame="ICRF")
-    atts, summary = {}, []
+    entries = []
     for rep in ident.sets:
         sid = int(rep["set"])
         if "attitude" not in rep:
-            summary.append({"set": sid, "status": rep["status"]})
+            entries.append({"set": sid, "status": "rejected", "reason": rep["status"]})
             continue
         sel = obs.set_id == sid
         if int(sel.sum()) < len(free) + 3:
-            summary.append({"set": sid, "status": f"only {int(sel.sum())} star transits"})
+            entries.append({"set": sid, "status": "rejected", "reason": f"only {int(sel.sum())} star transits"})
             continue
         ident_set = type(ident)(ident.source, ident.slit, ident.period_s, dict(rep["attitude"]))
         start = starting_values(obs.select(sel), config, FixedAxis, ident_set, None, free)
         sol = batch.solve(obs.select(sel), start, free, sigma_us=config.sensor.transit_sigma_us, reject_k=2.0)
-        ok = bool(sol.converged) and np.all(np.isfinite([sol.parameters[k] for k in ATTITUDE_KEYS]))
-        summary.append({"set": sid, "status": "solved" if ok else f"attitude not converged: {sol.reason}",
-                        "n_stars": int(sol.n_used), "rms_residual_us": float(sol.rms_residual_us)})
-        if ok:
-            atts[sid] = [float(sol.parameters[k]) for k in ATTITUDE_KEYS]
+        e = {"set": sid, "status": "solved", "n_stars": int(sol.n_used), "rms_residual_us": float(sol.rms_residual_us)}
+        entries.append(e)
+        if not (bool(sol.converged) and np.all(np.isfinite([sol.parameters[k] for k in ATTITUDE_KEYS]))):
+            e["status"], e["reason"] = "rejected", f"attitude not converged: {sol.termination}"
+            continue
+        e["_att"] = [float(sol.parameters[k]) for k in ATTITUDE_KEYS]
+        e["_axis"] = np.asarray(FixedAxis.spin_axis(sol.parameters), dtype=float)
+        ra, dec = axis_to_ra_dec(e["_axis"])
+        e["axis_ra_deg"], e["axis_dec_deg"] = float(ra), float(dec)
+        e["variance_factor"], e["chi2_p"] = set_variance_test(sol, alpha)
+        if e["chi2_p"] < alpha:
+            e["status"], e["reason"] = "rejected", (
+                f"rms {sol.rms_residual_us:.1f} us against a timing sigma of {config.sensor.transit_sigma_us:g} us: "
+                f"variance factor {e['variance_factor']:.2f}, chi-square p = {e['chi2_p']:.1e} < {alpha:g}")
+    check_set_attitudes(entries, _apriori_axis(config), float(checks.get("axis_apriori_deg", AXIS_APRIORI_DEG)),
+                        float(checks.get("axis_consensus_deg", AXIS_CONSENSUS_DEG)))
+    atts = {e["set"]: e["_att"] for e in entries if e["status"] == "solved"}
+    summary = [{k: v for k, v in e.items() if not k.startswith("_")} for e in entries]
     rows = []
     for i, (src, sl) in enumerate(zip(ident.source, ident.slit)):
         if src != "Moon" or tape.kind[i] != "pulse":
@@ -358,6 +485,9 @@ def _moon_rows_from_tape(path, tape, config):
             rows.append((i, int(sl), sid, atts[sid]))
     info = {"attitude_from": "stars (batch per set)", "labels_from": "identification",
             "identification": ident.status, "sets": summary}
+    if not rows:
+        why = "; ".join(f"set {e['set']}: {e['reason']}" for e in summary if e["status"] != "solved")
+        raise TapeUnusable(f"no data set with an accepted attitude and Moon egresses ({why or 'no sets'})")
     return rows, info
 
 
@@ -400,6 +530,15 @@ def cmd_navigate(args) -> int:
             raise UsageError("--start needs six numbers x,y,z,vx,vy,vz") from None
         if start.size != 6 or not np.all(np.isfinite(start)):
             raise UsageError("--start needs six finite numbers x,y,z,vx,vy,vz")
+    if args.max_iterations < 1:
+        raise UsageError("--max-iterations must be at least 1")
+    if not 0.0 < args.alpha < 1.0:
+        raise UsageError("--alpha must be between 0 and 1")
+    if args.epoch:            # checked before the tapes are read and identified
+        try:
+            time_from_utc(args.epoch)
+        except Exception as exc:  # noqa: BLE001
+            raise UsageError(f"--epoch: cannot read {args.epoch!r} ({exc})") from None
     config = load_config(args.config)
     sensor = SlitScanner(slit_width_arcmin=config.sensor.slit_width_arcmin,
                          field_halfwidth_deg=config.sensor.field_halfwidth_deg,
@@ -407,20 +546,36 @@ def cmd_navigate(args) -> int:
     tapes = [read_tape(p) for p in args.tapes]
     for path, tape in zip(args.tapes, tapes):
         refuse_probe_tape(path, tape)
-    epoch_iso = args.epoch or (tapes[0].epoch[:10] + "T00:00:00Z")
-    try:
-        epoch = time_from_utc(epoch_iso)
-    except Exception as exc:  # noqa: BLE001
-        raise UsageError(f"--epoch: cannot read {epoch_iso!r} ({exc})") from None
-    cols = {k: [] for k in ("t", "tau", "slit", "att", "zeta", "day", "set")}
-    per_tape = []
+    checks = {"axis_apriori_deg": args.axis_apriori_deg, "axis_consensus_deg": args.axis_consensus_deg,
+              "alpha": args.alpha}
+    per_tape, skipped, rejected_sets, tape_rows = [], [], [], []
     for n_tape, (path, tape) in enumerate(zip(args.tapes, tapes)):
         if args.truth is not None:
             rows, info = _moon_rows_from_truth(path, tape, args.truth[n_tape], sensor)
         else:
-            rows, info = _moon_rows_from_tape(path, tape, config)
+            try:
+                rows, info = _moon_rows_from_tape(path, tape, config, checks)
+            except TapeUnusable as exc:
+                skipped.append({"tape": path, "reason": str(exc)})
+                print(f"navigate: warning: {path}: skipped: {exc}", file=sys.stderr)
+                continue
+            for e in info["sets"]:
+                if e["status"] != "solved":
+                    rejected_sets.append({"tape": path, "set": e["set"], "reason": e["reason"]})
+                    print(f"navigate: warning: {path}: set {e['set']} not used: {e['reason']}", file=sys.stderr)
         per_tape.append({"tape": path, "n_moon": len(rows), **{k: v for k, v in info.items()
                                                                  if k not in ("attitude_from", "labels_from")}})
+        tape_rows.append((n_tape, path, tape, rows))
+    if not tape_rows:
+        raise InputError(args.tapes[0], None, "no tape can be used: " +
+                         "; ".join(f"{s_['tape']}: {s_['reason']}" for s_ in skipped))
+    epoch_iso = args.epoch or (tape_rows[0][2].epoch[:10] + "T00:00:00Z")
+    try:
+        epoch = time_from_utc(epoch_iso)
+    except Exception as exc:  # noqa: BLE001
+        raise UsageError(f"--epoch: cannot read {epoch_iso!r} ({exc})") from None
+    cols = {k: [] for k in ("t", "tau", "slit", "att", "zeta", "day", "set", "row")}
+    for n_tape, path, tape, rows in tape_rows:
         t_tape = []
         for i, slit, sid, att in rows:
             t_tape.append(tape.t[i] + 0.5 * tape.width[i])
@@ -429,25 +584,47 @@ def cmd_navigate(args) -> int:
             cols["zeta"].append(sensor.half_width_rad(att[ATTITUDE_KEYS.index("sigma_deg")]))
             cols["day"].append(tape.epoch[:10])
             cols["set"].append(n_tape * 100000 + sid)
+            cols["row"].append((path, i, sid))
         cols["t"].extend(t_tape)
         if t_tape:
             cols["tau"].extend(tdb_seconds_after(epoch, time_from_utc(tape.epoch, np.asarray(t_tape))))
     if len(cols["t"]) < 7:
-        raise InputError(args.tapes[0], None, f"only {len(cols['t'])} labelled Moon egress transits")
+        raise InputError(tape_rows[0][1], None, f"only {len(cols['t'])} labelled Moon egress transits")
     obs = N.NavObservations(cols["t"], cols["tau"], cols["slit"], np.asarray(cols["att"]), cols["zeta"], cols["day"],
                             cols["set"], args.sigma_us)
     if np.min(obs.tau_s) < 0:
         raise UsageError(f"--epoch {epoch_iso} is after the first transit")
     if start is None:
         start = geostationary_state(epoch, config.spacecraft.longitude_deg)
+    reject_k = args.reject_k if args.reject_k and args.reject_k > 0 else None
     sol = N.solve_orbit(obs, start, epoch, estimate_corrections=args.corrections,
-                        correction_apriori_us=args.correction_apriori_us, arc_extension=args.arc_extension)
+                        correction_apriori_us=args.correction_apriori_us, arc_extension=args.arc_extension,
+                        reject_k=reject_k, reject_passes=MOON_REJECT_PASSES, max_iterations=args.max_iterations)
+    warnings = []
+    lo, hi = variance_factor_interval(sol.dof, args.alpha)
+    if not lo <= sol.variance_factor <= hi:
+        warnings.append(f"variance factor {sol.variance_factor:.3g} outside its {1 - args.alpha:g} chi-square "
+                        f"interval [{lo:.3g}, {hi:.3g}] for {sol.dof} degrees of freedom: the timing sigma "
+                        f"(--sigma-us {args.sigma_us:g}) does not describe the residuals (rms "
+                        f"{sol.rms_residual_us:.2f} us), and the reported sigmas are not to be trusted")
+    if not sol.converged:
+        warnings.append(f"the orbit did NOT converge ({sol.reason}) after {sol.iterations} iterations")
+    used = sol.used if sol.used is not None else np.ones(len(obs), dtype=bool)
+    outliers = [{"tape": cols["row"][j][0], "row": cols["row"][j][1] + 1, "set": cols["row"][j][2],
+                 "slit": int(obs.slit[j]), "residual_us": float(sol.residuals_us[j])} for j in np.flatnonzero(~used)]
+    report = {"rejected_sets": rejected_sets, "skipped_tapes": skipped,
+              "moon_outliers": {"reject_k": reject_k, "passes": MOON_REJECT_PASSES, "n_rejected": len(outliers),
+                                "threshold_us": sol.rejection_threshold_us, "rejected": outliers},
+              "variance_factor_interval": [lo, hi], "alpha": args.alpha, "warnings": warnings,
+              "checks": {"axis_apriori_deg": args.axis_apriori_deg, "axis_consensus_deg": args.axis_consensus_deg,
+                         "chi2_alpha": args.alpha}}
     source = "truth" if args.truth is not None else None
     extra = {"labels_from": source or "identification", "attitude_from": source or "stars (batch per set)",
              "tapes": list(args.tapes), "a_priori_state": start.tolist(),
              "arc_tdb_s": [0.0, float(np.max(obs.tau_s))]}
     if args.truth is None:
         extra["per_tape"] = per_tape
+    extra["report"] = report
     doc = orbit_document(sol, epoch_iso, extra=extra)
     write_text(args.out, json.dumps(doc, indent=1) + "\n")
     if not args.quiet:
@@ -456,14 +633,22 @@ def cmd_navigate(args) -> int:
             for pt in per_tape:
                 n_ok = sum(1 for x in pt["sets"] if x["status"] == "solved")
                 print(f"navigate: {pt['tape']}: {pt['identification']}, {n_ok} of {len(pt['sets'])} set attitudes "
-                      f"from the stars, {pt['n_moon']} Moon egresses", file=sys.stderr)
-        print(f"navigate: {sol.n_used} Moon transits on {len(set(obs.day))} days, rms {sol.rms_residual_us:.2f} us, "
-              f"{sol.iterations} iterations, {'converged' if sol.converged else 'NOT converged: ' + sol.reason}, "
-              f"{sol.elapsed_s:.1f} s", file=sys.stderr)
+                      f"from the stars accepted, {pt['n_moon']} Moon egresses", file=sys.stderr)
+        print(f"navigate: {sol.n_used} Moon transits on {len(set(obs.day))} days ({len(outliers)} rejected beyond "
+              f"{'-' if reject_k is None else f'{reject_k:g}'} x rms), rms {sol.rms_residual_us:.2f} us, variance "
+              f"factor {sol.variance_factor:.3f}, {sol.iterations} iterations, "
+              f"{'converged' if sol.converged else 'NOT converged: ' + sol.reason}, {sol.elapsed_s:.1f} s",
+              file=sys.stderr)
         print(f"  r = {np.array2string(sol.state[:3], precision=3)} km  sigma {np.array2string(s[:3], precision=3)} km",
               file=sys.stderr)
         print(f"  v = {np.array2string(sol.state[3:6], precision=6)} km/s sigma {np.array2string(s[3:6], precision=6)}",
               file=sys.stderr)
+    for w in warnings:
+        print(f"navigate: warning: {w}", file=sys.stderr)
+    if not sol.converged:
+        print(f"navigate: error: the orbit did not converge ({sol.reason}) after {sol.iterations} iterations; "
+              f"no output written", file=sys.stderr)
+        return EXIT_FAILURE
     return EXIT_OK
 
 

@@ -203,6 +203,26 @@ def _truncation_variance(k_sigma: float) -> float:
     return 1.0 - 2.0 * k * float(norm.pdf(k)) / (2.0 * float(norm.cdf(k)) - 1.0)
 
 
+def reject_pass(z: np.ndarray, used: np.ndarray, reject_k: float):
+    """One pass of the outlier loop: ``(used & |z| <= reject_k * RMS(z[used]), reject_k * RMS)``.
+
+    The k-sigma rejection of :func:`solve` (SCAT's 2 x RMS), shared with the orbit's differential
+    correction (:func:`spintrack.filters.navigation.differential_correction.solve_orbit`); the caller
+    re-solves on the kept rows and calls it again until no row goes or its passes run out.
+
+    >>> reject_pass(np.array([1.0, -1.0, 1.0, -1.0, 9.0]), np.ones(5, bool), 1.5)[0].tolist()
+    [True, True, True, True, False]
+    """
+    used = np.asarray(used, dtype=bool)
+    rms = float(np.sqrt(np.mean(np.asarray(z)[used] ** 2)))
+    return used & (np.abs(z) <= reject_k * rms), reject_k * rms
+
+
+def variance_factor(r_w: np.ndarray, dof: int, threshold_w: float | None) -> float:
+    """Public name of :func:`_variance_factor` (the orbit solver uses it too)."""
+    return _variance_factor(r_w, dof, threshold_w)
+
+
 def _variance_factor(r_w: np.ndarray, dof: int, threshold_w: float | None) -> float:
     """Post-fit variance factor of unit-weight residuals.
 
@@ -276,12 +296,11 @@ def solve(observations: Observations, params0: Mapping, free: Sequence[str], mod
         if reject_k is None or passes >= reject_passes:
             break
         z = r_all / row_sigma if per_row else r_all     # mixed units: reject on residual / sigma
-        rms = float(np.sqrt(np.mean(z[used] ** 2)))
-        new_used = used & (np.abs(z) <= reject_k * rms)
+        new_used, new_threshold = reject_pass(z, used, reject_k)
         passes += 1
         if new_used.sum() == used.sum():
             break
-        threshold = reject_k * rms
+        threshold = new_threshold
         used = new_used
     threshold_w = None if threshold is None else (threshold if per_row else threshold / sigma_s)
     return _finish(problem, obs, x, r_all, used, J, w, row_sigma, threshold_w, total_iter, converged, reason,

@@ -123,7 +123,7 @@ def _identify_sets(tape, config, per_set, refine, geometry, sets, source, slit) 
     for sd in sets:
         identify_set(sd, pool, pairs, geometry, apriori)
     if not per_set:
-        _identify_with_common_axis(sets, pool, geometry)
+        _identify_with_common_axis(sets, pool, geometry, apriori)
     moon_units, moon_radii = _moon_for_sets(tape.epoch, [m for _, m in mids], config)
     velocities = observer_velocity_km_s(tape.epoch, [m for _, m in mids], config)
     conflicts = []
@@ -170,14 +170,35 @@ def _apriori_axis(config):
     return None
 
 
-def _identify_with_common_axis(sets, pool, geometry):
-    """Sets that failed alone, or whose axis is more than 0.5 deg from the best
-    set's, identified again with the best set's axis
+COMMON_AXIS_DEG = 0.5       # sets whose axes are within this of the reference agree with it
+APRIORI_REFERENCE_DEG = 3.0  # a reference set's axis is within this of the a-priori axis, when one is given
+
+
+def _reference_set(ok, apriori=None):
+    """The identified set whose axis the others are measured against: among the sets within
+    APRIORI_REFERENCE_DEG of the a-priori axis (all of them if none is, or without an a-priori), the one
+    whose axis the most sets share (within COMMON_AXIS_DEG), then the one with the most sources.  One
+    set identified alone at a wrong attitude with many sources must not become the tape's axis and
+    force its correct neighbours to it (issue 15)."""
+    cands = ok
+    if apriori is not None:
+        near = [sd for sd in ok if _axis_sep_deg(sd.match.Q[2], apriori) <= APRIORI_REFERENCE_DEG]
+        cands = near or ok
+
+    def votes(sd):
+        return sum(1 for o in ok if _axis_sep_deg(o.match.Q[2], sd.match.Q[2]) <= COMMON_AXIS_DEG)
+
+    return max(cands, key=lambda sd: (votes(sd), sd.match.n_sources, sd.match.n_matched))
+
+
+def _identify_with_common_axis(sets, pool, geometry, apriori=None):
+    """Sets that failed alone, or whose axis is more than 0.5 deg from the reference
+    set's (:func:`_reference_set`), identified again with the reference set's axis
     (:func:`~spintrack.filters.identify.link.identify_set_with_axis`)."""
     ok = [sd for sd in sets if sd.match is not None]
     if not ok:
         return
-    ref = max(ok, key=lambda sd: (sd.match.n_sources, sd.match.n_matched))
+    ref = _reference_set(ok, apriori)
     axis = ref.match.Q[2]
     for sd in sets:
         if sd.match is not None and _axis_sep_deg(sd.match.Q[2], axis) <= 0.5:

@@ -135,6 +135,13 @@ class OrbitSolution:
     phase_coefficients_us: dict = field(default_factory=dict)  # "a1".."a3", "b1".."b3" (or "b") -> (value, sigma)
     phase_deg: np.ndarray | None = None                     # Moon phase angle per row (phase model)
     nonlinearity: dict | None = None                        # see _nonlinearity (nonlinearity_check=True)
+    used: np.ndarray | None = None                          # (N,) rows in the fit (False: rejected, reject_k)
+    dof: int = 0                                            # n_used - unknowns
+    rejection_threshold_us: float | None = None             # the last k x RMS that rejected rows (None: none)
+
+    @property
+    def n_rejected(self) -> int:
+        return 0 if self.used is None else int((~self.used).sum())
 
     @property
     def sigma(self) -> np.ndarray:
@@ -265,7 +272,7 @@ def _normal_solve(J, r, w, rcond=1e-12, prior=None):
 
 def solve_orbit(obs: NavObservations, x0_guess, epoch, *, force_model=None, tables=None, step_s=None,
                 estimate_corrections=False, correction_apriori_us=None, probe: ProbeSetup | None = None,
-                max_iterations=MAX_ITERATIONS, xtol=XTOL_SIGMA, arc_extension=False, reject_k=None,
+                max_iterations=MAX_ITERATIONS, xtol=XTOL_SIGMA, arc_extension=False, reject_k=None, reject_passes=3,
                 tau_end_s=None, area_to_mass_m2_kg=0.01, correction_model=None, phase_common_slope=False,
                 nonlinearity_check=False) -> OrbitSolution:
     """Batch differential correction of the state at ``epoch`` (a skyfield Time; tau = 0).
@@ -278,7 +285,9 @@ def solve_orbit(obs: NavObservations, x0_guess, epoch, *, force_model=None, tabl
     spacecraft on the first-guess orbit: 6 unknowns, 4 with ``phase_common_slope``);
     ``correction_apriori_us``: a-priori sigma of the time corrections / phase-law coefficients
     (None: unconstrained);
-    ``reject_k``: after convergence drop transits beyond k x RMS and re-solve once;
+    ``reject_k``: after convergence drop transits beyond k x RMS and re-solve, up to ``reject_passes``
+    times (the attitude solver's loop, :func:`spintrack.filters.estimation.batch.reject_pass`; the
+    variance factor is then corrected for the truncation as there);
     ``nonlinearity_check``: measure the second-order term of the residuals over the 1-sigma
     ellipsoid (12 extra propagations; :attr:`OrbitSolution.nonlinearity`).
     """
@@ -286,6 +295,7 @@ def solve_orbit(obs: NavObservations, x0_guess, epoch, *, force_model=None, tabl
     # few lines around one Gauss-Newton loop whose state they share; split, each piece would take it all.
     import time as _time
 
+    from spintrack.filters.estimation.batch import reject_pass, variance_factor
     from spintrack.models.orbit import measurements as M
     from spintrack.models.orbit.forces import build_force_model
     from spintrack.models.orbit.integrate import GEO_STEP_S
@@ -339,17 +349,23 @@ def solve_orbit(obs: NavObservations, x0_guess, epoch, *, force_model=None, tabl
         stages = [np.ones(len(obs), dtype=bool)]
     total_iter = 0
     converged, reason = False, "not started"
-    passes = [None] if reject_k is None else [None, reject_k]
-    for k_reject in passes:
-        if k_reject is not None:
-            r, _, _ = problem.evaluate(p)
-            rms = np.sqrt(np.mean(r[used] ** 2))
-            used = np.abs(r) <= k_reject * rms
-            stages = [np.ones(len(obs), dtype=bool)]
+    threshold_w, n_pass = None, 0
+    while True:
         for stage_mask in stages:
             mask = stage_mask & used
             p, it, converged, reason = _iterate(problem, p, mask, w_all, prior, max_iterations, xtol, history)
             total_iter += it
+        if reject_k is None or n_pass >= reject_passes or not converged:
+            break
+        # the attitude solver's k-sigma loop (spintrack.filters.estimation.batch.reject_pass): drop the
+        # transits beyond reject_k x RMS of the kept ones, re-solve, until none goes or the passes run out
+        r, _, _ = problem.evaluate(p)
+        new_used, thr = reject_pass(r / (obs.sigma_us * 1e-6), used, reject_k)
+        n_pass += 1
+        if new_used.sum() == used.sum():
+            break
+        used, threshold_w = new_used, thr
+        stages = [np.ones(len(obs), dtype=bool)]
     r, J, traj = problem.evaluate(p)
     mask = used
     w = w_all[mask]
@@ -359,8 +375,8 @@ def solve_orbit(obs: NavObservations, x0_guess, epoch, *, force_model=None, tabl
         # the steps did: its truncated-SVD covariance would report sigmas of zero along the null space
         converged, reason = False, f"rank deficient: {rank} of {p.size} unknowns determined"
     dof = max(int(mask.sum()) - p.size, 1)
-    chi2 = float(np.sum(w * r[mask] ** 2))
-    vf = chi2 / dof
+    # chi^2 / dof, corrected for the truncation of the kept residuals when transits were rejected
+    vf = variance_factor(r[mask] * np.sqrt(w), dof, threshold_w)
     corr, phase_coef = {}, {}
     if problem.phase_f is None:
         for i, g in enumerate(problem.groups):
@@ -383,7 +399,8 @@ def solve_orbit(obs: NavObservations, x0_guess, epoch, *, force_model=None, tabl
         n_used=int(mask.sum()), iterations=total_iter, converged=converged, reason=reason, corrections_us=corr,
         probe_direction_deg=None if probe is None else (float(p[6]), float(p[7])), history=history,
         trajectory=traj, elapsed_s=_time.perf_counter() - started, correction_model=correction_model,
-        phase_coefficients_us=phase_coef, phase_deg=phase_deg, nonlinearity=nonlin)
+        phase_coefficients_us=phase_coef, phase_deg=phase_deg, nonlinearity=nonlin, used=used.copy(),
+        dof=int(dof), rejection_threshold_us=None if threshold_w is None else float(threshold_w * obs.sigma_us))
 
 
 def _phase_angles_deg(obs, epoch, force_model, x0_guess, step_s, n_steps):
