@@ -206,7 +206,7 @@ def test_a_run_that_does_not_converge_exits_1(case, tmp_path):
 def test_attitude_checks_on_known_axes():
     """check_set_attitudes on axes at known angles: 1 deg from four agreeing neighbours (consensus), 115 deg
     from the a-priori, and two sets alone that disagree; the agreeing ones are kept."""
-    from spintrack.filters.cli.navigate import check_set_attitudes
+    from spintrack.filters.navigation.tape_attitudes import check_set_attitudes
     from spintrack.models.frames import ra_dec_to_axis
 
     apriori = ra_dec_to_axis(220.0, -89.0)

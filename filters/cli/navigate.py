@@ -6,7 +6,8 @@
                            [--stars] [--days N] [--noise-rate 20]
     spintrack navigate TAPES... --config CFG --out ORBIT.json [--truth TRUTHS...]
                        [--epoch ISO] [--start x,y,z,vx,vy,vz] [--corrections] [--correction-apriori-us S]
-                       [--arc-extension] [--sigma-us 5] [--quiet]
+                       [--arc-extension] [--sigma-us 5] [--reject-k 3] [--axis-apriori-deg 3]
+                       [--axis-consensus-deg 0.5] [--alpha 1e-3] [--max-iterations 30] [--quiet]
 
 ``simulate-nav`` writes the 25 Sept - 3 Oct 1968 Moon sightings
 (Table 4-VIII windows) made on a propagated orbit
@@ -32,7 +33,14 @@ gets ``nav-config.toml``, the configuration of the simulated instrument
   (:func:`spintrack.filters.estimation.batch.solve`, free parameters from the configuration's
   ``[solve] free``, starting from the set's identification, 2-sigma
   rejection as ``spintrack solve``), and the Moon egresses labelled by the
-  identification in the sets with a converged solution are kept.
+  identification in the sets whose solution is accepted are kept
+  (:mod:`spintrack.filters.navigation.tape_attitudes`: converged, chi-square
+  test, a-priori and neighbour axes; issue 15); a tape that cannot be used
+  is skipped with a warning, exit 2 only if none can.
+
+The orbit fit rejects Moon egresses beyond ``--reject-k`` x RMS (the batch
+solver's loop); a run that does not converge exits 1 and writes nothing; a
+variance factor outside its chi-square interval is a warning (``report``).
 
 The trailing edge is ``t + width/2``.  It then runs
 :func:`spintrack.filters.navigation.differential_correction.solve_orbit` and writes ``spintrack-orbit/1``
@@ -47,6 +55,9 @@ import json
 import sys
 
 from spintrack.filters.cli.common import EXIT_FAILURE, EXIT_OK, UsageError, output_folder
+from spintrack.filters.navigation.tape_attitudes import (AXIS_APRIORI_DEG, AXIS_CONSENSUS_DEG, CHI2_ALPHA,
+                                                       MOON_REJECT_K, MOON_REJECT_PASSES, TapeUnusable,
+                                                       moon_rows_from_tape, variance_factor_interval)
 
 ORBIT_FORMAT = "spintrack-orbit/1"
 
@@ -348,149 +359,6 @@ def _moon_rows_from_truth(path, tape, tpath, sensor):
     return rows, {"attitude_from": "truth", "labels_from": "truth"}
 
 
-# Acceptance of a data set's attitude solution (docs/probe-navigation.md, "Which data sets are used").
-AXIS_APRIORI_DEG = 3.0      # largest angle between a set's spin axis and the configured [apriori] axis
-AXIS_CONSENSUS_DEG = 0.5    # largest angle between a set's axis and the median axis of its tape's sets
-CHI2_ALPHA = 1e-3           # a set's chi-square test, and the orbit's variance-factor interval
-MOON_REJECT_K = 3.0         # Moon egresses beyond k x RMS are rejected and the orbit re-solved
-MOON_REJECT_PASSES = 3
-
-
-class TapeUnusable(Exception):
-    """A tape navigate cannot use (its identification failed, or none of its data sets passed): the
-    tape is skipped with a warning while another tape is usable."""
-
-
-def _axis_sep_deg(a, b) -> float:
-    import numpy as np
-
-    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-    return float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1.0, 1.0))))
-
-
-def set_variance_test(sol, alpha: float):
-    """``(variance factor, p)``: the upper-tail chi-square probability of a set's post-fit
-    ``variance_factor x dof`` with ``dof = n_used - rank`` (scipy.stats.chi2); ``p < alpha``: the residuals
-    are far above the configured timing sigma (a wrong identification fits badly)."""
-    from scipy.stats import chi2
-
-    dof = max(int(sol.n_used) - int(sol.rank["rank"]), 1)
-    vf = float(sol.variance_factor)
-    return vf, float(chi2.sf(vf * dof, dof))
-
-
-def variance_factor_interval(dof: int, alpha: float):
-    """The two-sided ``1 - alpha`` interval of a variance factor ``chi^2 / dof`` with ``dof`` degrees of
-    freedom: ``(chi2.ppf(alpha/2, dof) / dof, chi2.ppf(1 - alpha/2, dof) / dof)``."""
-    from scipy.stats import chi2
-
-    dof = max(int(dof), 1)
-    return float(chi2.ppf(alpha / 2.0, dof) / dof), float(chi2.ppf(1.0 - alpha / 2.0, dof) / dof)
-
-
-def check_set_attitudes(entries, apriori_axis, axis_apriori_deg=AXIS_APRIORI_DEG,
-                        axis_consensus_deg=AXIS_CONSENSUS_DEG) -> None:
-    """Reject, in place, the solved sets of one tape whose spin axis is more than ``axis_apriori_deg``
-    from ``apriori_axis`` (None: no such test) or more than ``axis_consensus_deg`` from its
-    neighbours' consensus: the component-wise median of the axes of the tape's sets that passed the
-    a-priori test (with three or more sets, a minority of wrong sets does not move it; with two that
-    disagree, neither can be trusted and both go; one set alone has no neighbours).  ``entries``: dicts with ``"status"`` and, when solved,
-    ``"_axis"``; a rejected entry gets ``status = "rejected"`` and its ``reason``."""
-    import numpy as np
-
-    ok = [e for e in entries if e["status"] == "solved"]
-    for e in ok:
-        if apriori_axis is not None:
-            e["apriori_sep_deg"] = _axis_sep_deg(e["_axis"], apriori_axis)
-            if e["apriori_sep_deg"] > axis_apriori_deg:
-                e["status"], e["reason"] = "rejected", (f"spin axis {e['apriori_sep_deg']:.2f} deg from the a-priori "
-                                                        f"axis (limit {axis_apriori_deg:g} deg)")
-    ok = [e for e in ok if e["status"] == "solved"]
-    if len(ok) < 2:
-        return
-    med = None if len(ok) == 2 else np.median(np.array([o["_axis"] for o in ok]), axis=0)
-    for e in ok:
-        ref = [o for o in ok if o is not e][0]["_axis"] if med is None else med
-        e["consensus_sep_deg"] = _axis_sep_deg(e["_axis"], ref)
-    for e in ok:
-        if e["consensus_sep_deg"] > axis_consensus_deg:
-            what = "the other set's axis" if len(ok) == 2 else f"the median axis of the tape's {len(ok)} sets"
-            e["status"], e["reason"] = "rejected", (f"spin axis {e['consensus_sep_deg']:.2f} deg from {what} "
-                                                    f"(limit {axis_consensus_deg:g} deg)")
-
-
-def _moon_rows_from_tape(path, tape, config, checks=None):
-    """Moon egress rows of one tape: identification labels, per-set batch attitudes from the stars,
-    kept only for the sets whose solution passes the checks (``checks``: dict of axis_apriori_deg,
-    axis_consensus_deg, alpha; :func:`check_set_attitudes`, :func:`set_variance_test`).
-
-    Raises :class:`TapeUnusable` when the tape's identification fails or none of its sets passes."""
-    import numpy as np
-
-    from spintrack.filters.estimation import batch, observations, parameters
-    from spintrack.filters.identify.pipeline import _apriori_axis, identify_tape
-    from spintrack.filters.identify.starting_values import starting_values
-    from spintrack.models.attitude import FixedAxis
-    from spintrack.models.errors import InputError
-    from spintrack.models.frames import axis_to_ra_dec
-    from spintrack.models.orbit.measurements import ATTITUDE_KEYS
-
-    checks = checks or {}
-    alpha = float(checks.get("alpha", CHI2_ALPHA))
-    free = list(config.solve.free)
-    unknown = [f for f in free if f not in parameters.model_parameters(FixedAxis)]
-    if unknown:
-        raise InputError(config.path, None, f"[solve] free: unknown parameter(s) {', '.join(unknown)}")
-    ident = identify_tape(tape, config)
-    if not ident.identified:
-        raise TapeUnusable(f"identification failed: {ident.reason or ident.status}")
-    obs = observations.observations_from_labels(tape, ident.source, ident.slit, config, frame="ICRF")
-    entries = []
-    for rep in ident.sets:
-        sid = int(rep["set"])
-        if "attitude" not in rep:
-            entries.append({"set": sid, "status": "rejected", "reason": rep["status"]})
-            continue
-        sel = obs.set_id == sid
-        if int(sel.sum()) < len(free) + 3:
-            entries.append({"set": sid, "status": "rejected", "reason": f"only {int(sel.sum())} star transits"})
-            continue
-        ident_set = type(ident)(ident.source, ident.slit, ident.period_s, dict(rep["attitude"]))
-        start = starting_values(obs.select(sel), config, FixedAxis, ident_set, None, free)
-        sol = batch.solve(obs.select(sel), start, free, sigma_us=config.sensor.transit_sigma_us, reject_k=2.0)
-        e = {"set": sid, "status": "solved", "n_stars": int(sol.n_used), "rms_residual_us": float(sol.rms_residual_us)}
-        entries.append(e)
-        if not (bool(sol.converged) and np.all(np.isfinite([sol.parameters[k] for k in ATTITUDE_KEYS]))):
-            e["status"], e["reason"] = "rejected", f"attitude not converged: {sol.termination}"
-            continue
-        e["_att"] = [float(sol.parameters[k]) for k in ATTITUDE_KEYS]
-        e["_axis"] = np.asarray(FixedAxis.spin_axis(sol.parameters), dtype=float)
-        ra, dec = axis_to_ra_dec(e["_axis"])
-        e["axis_ra_deg"], e["axis_dec_deg"] = float(ra), float(dec)
-        e["variance_factor"], e["chi2_p"] = set_variance_test(sol, alpha)
-        if e["chi2_p"] < alpha:
-            e["status"], e["reason"] = "rejected", (
-                f"rms {sol.rms_residual_us:.1f} us against a timing sigma of {config.sensor.transit_sigma_us:g} us: "
-                f"variance factor {e['variance_factor']:.2f}, chi-square p = {e['chi2_p']:.1e} < {alpha:g}")
-    check_set_attitudes(entries, _apriori_axis(config), float(checks.get("axis_apriori_deg", AXIS_APRIORI_DEG)),
-                        float(checks.get("axis_consensus_deg", AXIS_CONSENSUS_DEG)))
-    atts = {e["set"]: e["_att"] for e in entries if e["status"] == "solved"}
-    summary = [{k: v for k, v in e.items() if not k.startswith("_")} for e in entries]
-    rows = []
-    for i, (src, sl) in enumerate(zip(ident.source, ident.slit)):
-        if src != "Moon" or tape.kind[i] != "pulse":
-            continue
-        sid = int(tape.set_id[i])
-        if sid in atts and np.isfinite(tape.width[i]) and int(sl) in (1, 2, 3):
-            rows.append((i, int(sl), sid, atts[sid]))
-    info = {"attitude_from": "stars (batch per set)", "labels_from": "identification",
-            "identification": ident.status, "sets": summary}
-    if not rows:
-        why = "; ".join(f"set {e['set']}: {e['reason']}" for e in summary if e["status"] != "solved")
-        raise TapeUnusable(f"no data set with an accepted attitude and Moon egresses ({why or 'no sets'})")
-    return rows, info
-
-
 PROBE_SCENARIO = "probe-navigation-1968"
 
 
@@ -506,18 +374,10 @@ def refuse_probe_tape(path, tape) -> None:
                                      f"(spintrack.filters.navigation.probe_experiment, docs/probe-navigation.md)")
 
 
-def cmd_navigate(args) -> int:
+def _check_arguments(args):
+    """The options checked before any tape is read or identified; returns the ``--start`` state or None."""
     import numpy as np
 
-    from spintrack.filters.navigation import differential_correction as N
-    from spintrack.models.atomic import write_text
-    from spintrack.filters.io.config import load_config
-    from spintrack.models.errors import InputError
-    from spintrack.filters.io.tape_reader import read_tape
-    from spintrack.models.orbit.geostationary import geostationary_state
-    from spintrack.models.orbit.measurements import ATTITUDE_KEYS
-    from spintrack.models.orbit.simulate_nav import tdb_seconds_after
-    from spintrack.models.sensors.slit_scanner import SlitScanner
     from spintrack.models.timescales import time_from_utc
 
     if args.truth is not None and len(args.truth) != len(args.tapes):
@@ -539,13 +399,13 @@ def cmd_navigate(args) -> int:
             time_from_utc(args.epoch)
         except Exception as exc:  # noqa: BLE001
             raise UsageError(f"--epoch: cannot read {args.epoch!r} ({exc})") from None
-    config = load_config(args.config)
-    sensor = SlitScanner(slit_width_arcmin=config.sensor.slit_width_arcmin,
-                         field_halfwidth_deg=config.sensor.field_halfwidth_deg,
-                         optical_axis_offset_deg=config.sensor.optical_axis_offset_deg)
-    tapes = [read_tape(p) for p in args.tapes]
-    for path, tape in zip(args.tapes, tapes):
-        refuse_probe_tape(path, tape)
+    return start
+
+
+def _tape_rows(args, tapes, config, sensor):
+    """Each tape's Moon rows (from ``--truth``, or identified with the data sets' accepted attitudes);
+    a tape that cannot be used is skipped with a warning. Returns (per_tape, skipped, rejected_sets,
+    [(n_tape, path, tape, rows)])."""
     checks = {"axis_apriori_deg": args.axis_apriori_deg, "axis_consensus_deg": args.axis_consensus_deg,
               "alpha": args.alpha}
     per_tape, skipped, rejected_sets, tape_rows = [], [], [], []
@@ -554,7 +414,7 @@ def cmd_navigate(args) -> int:
             rows, info = _moon_rows_from_truth(path, tape, args.truth[n_tape], sensor)
         else:
             try:
-                rows, info = _moon_rows_from_tape(path, tape, config, checks)
+                rows, info = moon_rows_from_tape(path, tape, config, checks)
             except TapeUnusable as exc:
                 skipped.append({"tape": path, "reason": str(exc)})
                 print(f"navigate: warning: {path}: skipped: {exc}", file=sys.stderr)
@@ -566,6 +426,58 @@ def cmd_navigate(args) -> int:
         per_tape.append({"tape": path, "n_moon": len(rows), **{k: v for k, v in info.items()
                                                                  if k not in ("attitude_from", "labels_from")}})
         tape_rows.append((n_tape, path, tape, rows))
+    return per_tape, skipped, rejected_sets, tape_rows
+
+
+def _orbit_report(args, sol, obs, row_of, reject_k, rejected_sets, skipped) -> dict:
+    """The output's ``report``: rejected sets, skipped tapes, Moon outliers, variance-factor interval and
+    warnings (docs/formats.md)."""
+    import numpy as np
+
+    warnings = []
+    lo, hi = variance_factor_interval(sol.dof, args.alpha)
+    if not lo <= sol.variance_factor <= hi:
+        warnings.append(f"variance factor {sol.variance_factor:.3g} outside its {1 - args.alpha:g} chi-square "
+                        f"interval [{lo:.3g}, {hi:.3g}] for {sol.dof} degrees of freedom: the timing sigma "
+                        f"(--sigma-us {args.sigma_us:g}) does not describe the residuals (rms "
+                        f"{sol.rms_residual_us:.2f} us), and the reported sigmas are not to be trusted")
+    if not sol.converged:
+        warnings.append(f"the orbit did NOT converge ({sol.reason}) after {sol.iterations} iterations")
+    used = sol.used if sol.used is not None else np.ones(len(obs), dtype=bool)
+    outliers = [{"tape": row_of[j][0], "row": row_of[j][1] + 1, "set": row_of[j][2],
+                 "slit": int(obs.slit[j]), "residual_us": float(sol.residuals_us[j])} for j in np.flatnonzero(~used)]
+    report = {"rejected_sets": rejected_sets, "skipped_tapes": skipped,
+              "moon_outliers": {"reject_k": reject_k, "passes": MOON_REJECT_PASSES, "n_rejected": len(outliers),
+                                "threshold_us": sol.rejection_threshold_us, "rejected": outliers},
+              "variance_factor_interval": [lo, hi], "alpha": args.alpha, "warnings": warnings,
+              "checks": {"axis_apriori_deg": args.axis_apriori_deg, "axis_consensus_deg": args.axis_consensus_deg,
+                         "chi2_alpha": args.alpha}}
+    return report
+
+
+def cmd_navigate(args) -> int:
+    import numpy as np
+
+    from spintrack.filters.navigation import differential_correction as N
+    from spintrack.models.atomic import write_text
+    from spintrack.filters.io.config import load_config
+    from spintrack.models.errors import InputError
+    from spintrack.filters.io.tape_reader import read_tape
+    from spintrack.models.orbit.geostationary import geostationary_state
+    from spintrack.models.orbit.measurements import ATTITUDE_KEYS
+    from spintrack.models.orbit.simulate_nav import tdb_seconds_after
+    from spintrack.models.sensors.slit_scanner import SlitScanner
+    from spintrack.models.timescales import time_from_utc
+
+    start = _check_arguments(args)
+    config = load_config(args.config)
+    sensor = SlitScanner(slit_width_arcmin=config.sensor.slit_width_arcmin,
+                         field_halfwidth_deg=config.sensor.field_halfwidth_deg,
+                         optical_axis_offset_deg=config.sensor.optical_axis_offset_deg)
+    tapes = [read_tape(p) for p in args.tapes]
+    for path, tape in zip(args.tapes, tapes):
+        refuse_probe_tape(path, tape)
+    per_tape, skipped, rejected_sets, tape_rows = _tape_rows(args, tapes, config, sensor)
     if not tape_rows:
         raise InputError(args.tapes[0], None, "no tape can be used: " +
                          "; ".join(f"{s_['tape']}: {s_['reason']}" for s_ in skipped))
@@ -600,24 +512,8 @@ def cmd_navigate(args) -> int:
     sol = N.solve_orbit(obs, start, epoch, estimate_corrections=args.corrections,
                         correction_apriori_us=args.correction_apriori_us, arc_extension=args.arc_extension,
                         reject_k=reject_k, reject_passes=MOON_REJECT_PASSES, max_iterations=args.max_iterations)
-    warnings = []
-    lo, hi = variance_factor_interval(sol.dof, args.alpha)
-    if not lo <= sol.variance_factor <= hi:
-        warnings.append(f"variance factor {sol.variance_factor:.3g} outside its {1 - args.alpha:g} chi-square "
-                        f"interval [{lo:.3g}, {hi:.3g}] for {sol.dof} degrees of freedom: the timing sigma "
-                        f"(--sigma-us {args.sigma_us:g}) does not describe the residuals (rms "
-                        f"{sol.rms_residual_us:.2f} us), and the reported sigmas are not to be trusted")
-    if not sol.converged:
-        warnings.append(f"the orbit did NOT converge ({sol.reason}) after {sol.iterations} iterations")
-    used = sol.used if sol.used is not None else np.ones(len(obs), dtype=bool)
-    outliers = [{"tape": cols["row"][j][0], "row": cols["row"][j][1] + 1, "set": cols["row"][j][2],
-                 "slit": int(obs.slit[j]), "residual_us": float(sol.residuals_us[j])} for j in np.flatnonzero(~used)]
-    report = {"rejected_sets": rejected_sets, "skipped_tapes": skipped,
-              "moon_outliers": {"reject_k": reject_k, "passes": MOON_REJECT_PASSES, "n_rejected": len(outliers),
-                                "threshold_us": sol.rejection_threshold_us, "rejected": outliers},
-              "variance_factor_interval": [lo, hi], "alpha": args.alpha, "warnings": warnings,
-              "checks": {"axis_apriori_deg": args.axis_apriori_deg, "axis_consensus_deg": args.axis_consensus_deg,
-                         "chi2_alpha": args.alpha}}
+    report = _orbit_report(args, sol, obs, cols["row"], reject_k, rejected_sets, skipped)
+    warnings, outliers = report["warnings"], report["moon_outliers"]["rejected"]
     source = "truth" if args.truth is not None else None
     extra = {"labels_from": source or "identification", "attitude_from": source or "stars (batch per set)",
              "tapes": list(args.tapes), "a_priori_state": start.tolist(),
