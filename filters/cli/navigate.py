@@ -6,7 +6,8 @@
                            [--stars] [--days N] [--noise-rate 20]
     spintrack navigate TAPES... --config CFG --out ORBIT.json [--truth TRUTHS...]
                        [--epoch ISO] [--start x,y,z,vx,vy,vz] [--corrections] [--correction-apriori-us S]
-                       [--arc-extension] [--sigma-us 5] [--quiet]
+                       [--arc-extension] [--sigma-us 5] [--reject-k 3] [--axis-apriori-deg 3]
+                       [--axis-consensus-deg 0.5] [--alpha 1e-3] [--max-iterations 30] [--quiet]
 
 ``simulate-nav`` writes the 25 Sept - 3 Oct 1968 Moon sightings
 (Table 4-VIII windows) made on a propagated orbit
@@ -32,7 +33,14 @@ gets ``nav-config.toml``, the configuration of the simulated instrument
   (:func:`spintrack.filters.estimation.batch.solve`, free parameters from the configuration's
   ``[solve] free``, starting from the set's identification, 2-sigma
   rejection as ``spintrack solve``), and the Moon egresses labelled by the
-  identification in the sets with a converged solution are kept.
+  identification in the sets whose solution is accepted are kept
+  (:mod:`spintrack.filters.navigation.tape_attitudes`: converged, chi-square
+  test, a-priori and neighbour axes; issue 15); a tape that cannot be used
+  is skipped with a warning, exit 2 only if none can.
+
+The orbit fit rejects Moon egresses beyond ``--reject-k`` x RMS (the batch
+solver's loop); a run that does not converge exits 1 and writes nothing; a
+variance factor outside its chi-square interval is a warning (``report``).
 
 The trailing edge is ``t + width/2``.  It then runs
 :func:`spintrack.filters.navigation.differential_correction.solve_orbit` and writes ``spintrack-orbit/1``
@@ -46,7 +54,10 @@ from __future__ import annotations
 import json
 import sys
 
-from spintrack.filters.cli.common import EXIT_OK, UsageError, output_folder
+from spintrack.filters.cli.common import EXIT_FAILURE, EXIT_OK, UsageError, output_folder
+from spintrack.filters.navigation.tape_attitudes import (AXIS_APRIORI_DEG, AXIS_CONSENSUS_DEG, CHI2_ALPHA,
+                                                       MOON_REJECT_K, MOON_REJECT_PASSES, TapeUnusable,
+                                                       moon_rows_from_tape, variance_factor_interval)
 
 ORBIT_FORMAT = "spintrack-orbit/1"
 
@@ -70,7 +81,22 @@ def register(subparsers) -> None:
     p.add_argument("--correction-apriori-us", type=float, help="a-priori sigma of the corrections (us)")
     p.add_argument("--arc-extension", action="store_true", help="add the days one at a time (long gaps)")
     p.add_argument("--sigma-us", type=float, default=5.0, help="timing sigma of a Moon egress (default 5 us)")
-    p.add_argument("--quiet", action="store_true", help="no summary on standard error")
+    p.add_argument("--reject-k", type=float, default=MOON_REJECT_K,
+                   help=f"reject Moon egresses beyond K x rms and re-solve, up to {MOON_REJECT_PASSES} passes "
+                        f"(default {MOON_REJECT_K:g}; 0: keep all)")
+    p.add_argument("--axis-apriori-deg", type=float, default=AXIS_APRIORI_DEG,
+                   help=f"reject a data set whose solved spin axis is farther than this from the [apriori] axis "
+                        f"(default {AXIS_APRIORI_DEG:g} deg)")
+    p.add_argument("--axis-consensus-deg", type=float, default=AXIS_CONSENSUS_DEG,
+                   help=f"reject a data set whose spin axis is farther than this from the median axis of its "
+                        f"tape's sets (default {AXIS_CONSENSUS_DEG:g} deg)")
+    p.add_argument("--alpha", type=float, default=CHI2_ALPHA,
+                   help=f"chi-square level: a set whose variance factor exceeds its 1-alpha quantile is rejected; "
+                        f"an orbit variance factor outside its two-sided interval is a warning (default {CHI2_ALPHA:g})")
+    p.add_argument("--max-iterations", type=int, default=30,
+                   help="differential-correction iterations before the run stops as not converged (exit 1; "
+                        "default 30)")
+    p.add_argument("--quiet", action="store_true", help="no summary on standard error (warnings are still printed)")
     p.set_defaults(func=cmd_navigate, paths=(("tapes", "config", "truth"), ("out",)))
 
     p = subparsers.add_parser(
@@ -218,7 +244,7 @@ def cmd_simulate_nav(args) -> int:
 
     from spintrack.models.atomic import write_text
     from spintrack.filters.cli.common import EXIT_OK as ok
-    from spintrack.filters.io.tape import TAPE_FORMAT, Tape, format_tape
+    from spintrack.filters.io.tape import format_tape
     from spintrack.models.orbit.simulate_nav import (ARC_1968, SLIT_DAY270, TABLE_4_IX_US, NavScenario, simulate_moon_navigation)
 
     biases = None
@@ -236,7 +262,37 @@ def cmd_simulate_nav(args) -> int:
     out = output_folder(args, "out")      # the call's staging folder: DIR gets every file when the call succeeds
     outputs = []
     n_star = 0
+    for date, tape, truth, n in moon_tapes(sim, scenario, stars, args.seed, args.sigma_us,
+                                           args.noise_rate if args.stars else None):
+        n_star += n
+        outputs.append((out / f"moon-{date}.csv", format_tape(tape)))
+        outputs.append((out / f"moon-{date}.truth.json", json.dumps(truth, indent=1) + "\n"))
+    if args.stars:
+        outputs.append((out / "nav-config.toml", NAV_CONFIG.format(sigma_us=30.0, **SLIT_DAY270)))
+    for path, text in outputs:
+        write_text(path, text)
+    if not args.quiet:
+        extra = f", {n_star} star pulses" if args.stars else ""
+        print(f"simulate-nav: {len(sim)} Moon egress transits{extra} on {len(sim.tape_epoch)} days -> {args.out}/",
+              file=sys.stderr)
+    return ok
+
+
+def moon_tapes(sim, scenario, stars, seed, sigma_us, noise_rate=None) -> list:
+    """The ``spintrack-tape/1`` and ``spintrack-truth/1`` of each day of a
+    :class:`spintrack.models.orbit.simulate_nav.NavSimulation`: ``[(date, Tape, truth dict, n_star)]``.
+
+    ``stars``: :func:`star_pulses` (``{}``: Moon pulses only); ``noise_rate``: recorded in the truth
+    when the tapes hold star pulses (None: they do not).  ``simulate-nav`` writes these; a test may
+    change ``stars`` (another attitude's pulses for one set) before calling it.
+    """
+    import numpy as np
+
+    from spintrack.filters.io.tape import TAPE_FORMAT, Tape
+
+    out_tapes = []
     for date, epoch in sim.tape_epoch.items():
+        n_star = 0
         rows = np.nonzero(sim.date == date)[0]
         keys = sorted(set(int(k) for k in sim.set_key[rows]) | {k for k in stars if k in sim.attitude_true
                                                                   and set_windows(scenario)[k][0] == date})
@@ -264,26 +320,17 @@ def cmd_simulate_nav(args) -> int:
                     kind=np.array(["pulse"] * n), width=np.asarray(col["width"], dtype=float),
                     amplitude=np.full(n, np.nan))
         truth = {"format": "spintrack-truth/1", "scenario": "moon-navigation-1968", "epoch": epoch, "frame": "ICRF",
-                 "model": "fixed-axis", "seed": int(args.seed), "moon_sigma_us": args.sigma_us,
+                 "model": "fixed-axis", "seed": int(seed), "moon_sigma_us": sigma_us,
                  "set_attitudes": [{"set": local[k], **sim.attitude_true[k]} for k in keys],
                  "orbit": {"epoch": sim.orbit_epoch_utc, "frame": "GCRS", "time_scale": "TDB",
                            "r_km": sim.truth_state[:3].tolist(), "v_km_s": sim.truth_state[3:].tolist()},
                  "rows": [{"source": src, "slit": int(sl), "t_true": (None if not np.isfinite(tt) else float(tt))}
                           for src, sl, tt in zip(col["source"], col["slit"], col["t_true"])]}
-        if args.stars:
+        if noise_rate is not None:
             truth["transit_sigma_us"] = 30.0
-            truth["noise_rate_hz"] = args.noise_rate
-        outputs.append((out / f"moon-{date}.csv", format_tape(tape)))
-        outputs.append((out / f"moon-{date}.truth.json", json.dumps(truth, indent=1) + "\n"))
-    if args.stars:
-        outputs.append((out / "nav-config.toml", NAV_CONFIG.format(sigma_us=30.0, **SLIT_DAY270)))
-    for path, text in outputs:
-        write_text(path, text)
-    if not args.quiet:
-        extra = f", {n_star} star pulses" if args.stars else ""
-        print(f"simulate-nav: {len(sim)} Moon egress transits{extra} on {len(sim.tape_epoch)} days -> {args.out}/",
-              file=sys.stderr)
-    return ok
+            truth["noise_rate_hz"] = noise_rate
+        out_tapes.append((date, tape, truth, n_star))
+    return out_tapes
 
 
 def _moon_rows_from_truth(path, tape, tpath, sensor):
@@ -312,55 +359,6 @@ def _moon_rows_from_truth(path, tape, tpath, sensor):
     return rows, {"attitude_from": "truth", "labels_from": "truth"}
 
 
-def _moon_rows_from_tape(path, tape, config):
-    """Moon egress rows of one tape: identification labels, per-set batch attitudes from the stars."""
-    import numpy as np
-
-    from spintrack.filters.estimation import batch, observations, parameters
-    from spintrack.filters.identify.starting_values import starting_values
-    from spintrack.models.errors import InputError
-    from spintrack.filters.identify.pipeline import identify_tape
-    from spintrack.models.attitude import FixedAxis
-    from spintrack.models.orbit.measurements import ATTITUDE_KEYS
-
-    ident = identify_tape(tape, config)
-    if not ident.identified:
-        raise InputError(path, None, f"identification failed: {ident.reason or ident.status}")
-    free = list(config.solve.free)
-    unknown = [f for f in free if f not in parameters.model_parameters(FixedAxis)]
-    if unknown:
-        raise InputError(config.path, None, f"[solve] free: unknown parameter(s) {', '.join(unknown)}")
-    obs = observations.observations_from_labels(tape, ident.source, ident.slit, config, frame="ICRF")
-    atts, summary = {}, []
-    for rep in ident.sets:
-        sid = int(rep["set"])
-        if "attitude" not in rep:
-            summary.append({"set": sid, "status": rep["status"]})
-            continue
-        sel = obs.set_id == sid
-        if int(sel.sum()) < len(free) + 3:
-            summary.append({"set": sid, "status": f"only {int(sel.sum())} star transits"})
-            continue
-        ident_set = type(ident)(ident.source, ident.slit, ident.period_s, dict(rep["attitude"]))
-        start = starting_values(obs.select(sel), config, FixedAxis, ident_set, None, free)
-        sol = batch.solve(obs.select(sel), start, free, sigma_us=config.sensor.transit_sigma_us, reject_k=2.0)
-        ok = bool(sol.converged) and np.all(np.isfinite([sol.parameters[k] for k in ATTITUDE_KEYS]))
-        summary.append({"set": sid, "status": "solved" if ok else f"attitude not converged: {sol.reason}",
-                        "n_stars": int(sol.n_used), "rms_residual_us": float(sol.rms_residual_us)})
-        if ok:
-            atts[sid] = [float(sol.parameters[k]) for k in ATTITUDE_KEYS]
-    rows = []
-    for i, (src, sl) in enumerate(zip(ident.source, ident.slit)):
-        if src != "Moon" or tape.kind[i] != "pulse":
-            continue
-        sid = int(tape.set_id[i])
-        if sid in atts and np.isfinite(tape.width[i]) and int(sl) in (1, 2, 3):
-            rows.append((i, int(sl), sid, atts[sid]))
-    info = {"attitude_from": "stars (batch per set)", "labels_from": "identification",
-            "identification": ident.status, "sets": summary}
-    return rows, info
-
-
 PROBE_SCENARIO = "probe-navigation-1968"
 
 
@@ -374,6 +372,87 @@ def refuse_probe_tape(path, tape) -> None:
                                      f"probe): navigate reads Moon-egress tapes only and does not read probe tapes; "
                                      f"the ejected probe's orbit is solved from the library "
                                      f"(spintrack.filters.navigation.probe_experiment, docs/probe-navigation.md)")
+
+
+def _check_arguments(args):
+    """The options checked before any tape is read or identified; returns the ``--start`` state or None."""
+    import numpy as np
+
+    from spintrack.models.timescales import time_from_utc
+
+    if args.truth is not None and len(args.truth) != len(args.tapes):
+        raise UsageError(f"--truth: {len(args.truth)} files for {len(args.tapes)} tapes (one per tape)")
+    start = None
+    if args.start:            # checked before the tapes are read and identified
+        try:
+            start = np.array([float(v) for v in args.start.split(",")])
+        except ValueError:
+            raise UsageError("--start needs six numbers x,y,z,vx,vy,vz") from None
+        if start.size != 6 or not np.all(np.isfinite(start)):
+            raise UsageError("--start needs six finite numbers x,y,z,vx,vy,vz")
+    if args.max_iterations < 1:
+        raise UsageError("--max-iterations must be at least 1")
+    if not 0.0 < args.alpha < 1.0:
+        raise UsageError("--alpha must be between 0 and 1")
+    if args.epoch:            # checked before the tapes are read and identified
+        try:
+            time_from_utc(args.epoch)
+        except Exception as exc:  # noqa: BLE001
+            raise UsageError(f"--epoch: cannot read {args.epoch!r} ({exc})") from None
+    return start
+
+
+def _tape_rows(args, tapes, config, sensor):
+    """Each tape's Moon rows (from ``--truth``, or identified with the data sets' accepted attitudes);
+    a tape that cannot be used is skipped with a warning. Returns (per_tape, skipped, rejected_sets,
+    [(n_tape, path, tape, rows)])."""
+    checks = {"axis_apriori_deg": args.axis_apriori_deg, "axis_consensus_deg": args.axis_consensus_deg,
+              "alpha": args.alpha}
+    per_tape, skipped, rejected_sets, tape_rows = [], [], [], []
+    for n_tape, (path, tape) in enumerate(zip(args.tapes, tapes)):
+        if args.truth is not None:
+            rows, info = _moon_rows_from_truth(path, tape, args.truth[n_tape], sensor)
+        else:
+            try:
+                rows, info = moon_rows_from_tape(path, tape, config, checks)
+            except TapeUnusable as exc:
+                skipped.append({"tape": path, "reason": str(exc)})
+                print(f"navigate: warning: {path}: skipped: {exc}", file=sys.stderr)
+                continue
+            for e in info["sets"]:
+                if e["status"] != "solved":
+                    rejected_sets.append({"tape": path, "set": e["set"], "reason": e["reason"]})
+                    print(f"navigate: warning: {path}: set {e['set']} not used: {e['reason']}", file=sys.stderr)
+        per_tape.append({"tape": path, "n_moon": len(rows), **{k: v for k, v in info.items()
+                                                                 if k not in ("attitude_from", "labels_from")}})
+        tape_rows.append((n_tape, path, tape, rows))
+    return per_tape, skipped, rejected_sets, tape_rows
+
+
+def _orbit_report(args, sol, obs, row_of, reject_k, rejected_sets, skipped) -> dict:
+    """The output's ``report``: rejected sets, skipped tapes, Moon outliers, variance-factor interval and
+    warnings (docs/formats.md)."""
+    import numpy as np
+
+    warnings = []
+    lo, hi = variance_factor_interval(sol.dof, args.alpha)
+    if not lo <= sol.variance_factor <= hi:
+        warnings.append(f"variance factor {sol.variance_factor:.3g} outside its {1 - args.alpha:g} chi-square "
+                        f"interval [{lo:.3g}, {hi:.3g}] for {sol.dof} degrees of freedom: the timing sigma "
+                        f"(--sigma-us {args.sigma_us:g}) does not describe the residuals (rms "
+                        f"{sol.rms_residual_us:.2f} us), and the reported sigmas are not to be trusted")
+    if not sol.converged:
+        warnings.append(f"the orbit did NOT converge ({sol.reason}) after {sol.iterations} iterations")
+    used = sol.used if sol.used is not None else np.ones(len(obs), dtype=bool)
+    outliers = [{"tape": row_of[j][0], "row": row_of[j][1] + 1, "set": row_of[j][2],
+                 "slit": int(obs.slit[j]), "residual_us": float(sol.residuals_us[j])} for j in np.flatnonzero(~used)]
+    report = {"rejected_sets": rejected_sets, "skipped_tapes": skipped,
+              "moon_outliers": {"reject_k": reject_k, "passes": MOON_REJECT_PASSES, "n_rejected": len(outliers),
+                                "threshold_us": sol.rejection_threshold_us, "rejected": outliers},
+              "variance_factor_interval": [lo, hi], "alpha": args.alpha, "warnings": warnings,
+              "checks": {"axis_apriori_deg": args.axis_apriori_deg, "axis_consensus_deg": args.axis_consensus_deg,
+                         "chi2_alpha": args.alpha}}
+    return report
 
 
 def cmd_navigate(args) -> int:
@@ -390,16 +469,7 @@ def cmd_navigate(args) -> int:
     from spintrack.models.sensors.slit_scanner import SlitScanner
     from spintrack.models.timescales import time_from_utc
 
-    if args.truth is not None and len(args.truth) != len(args.tapes):
-        raise UsageError(f"--truth: {len(args.truth)} files for {len(args.tapes)} tapes (one per tape)")
-    start = None
-    if args.start:            # checked before the tapes are read and identified
-        try:
-            start = np.array([float(v) for v in args.start.split(",")])
-        except ValueError:
-            raise UsageError("--start needs six numbers x,y,z,vx,vy,vz") from None
-        if start.size != 6 or not np.all(np.isfinite(start)):
-            raise UsageError("--start needs six finite numbers x,y,z,vx,vy,vz")
+    start = _check_arguments(args)
     config = load_config(args.config)
     sensor = SlitScanner(slit_width_arcmin=config.sensor.slit_width_arcmin,
                          field_halfwidth_deg=config.sensor.field_halfwidth_deg,
@@ -407,20 +477,17 @@ def cmd_navigate(args) -> int:
     tapes = [read_tape(p) for p in args.tapes]
     for path, tape in zip(args.tapes, tapes):
         refuse_probe_tape(path, tape)
-    epoch_iso = args.epoch or (tapes[0].epoch[:10] + "T00:00:00Z")
+    per_tape, skipped, rejected_sets, tape_rows = _tape_rows(args, tapes, config, sensor)
+    if not tape_rows:
+        raise InputError(args.tapes[0], None, "no tape can be used: " +
+                         "; ".join(f"{s_['tape']}: {s_['reason']}" for s_ in skipped))
+    epoch_iso = args.epoch or (tape_rows[0][2].epoch[:10] + "T00:00:00Z")
     try:
         epoch = time_from_utc(epoch_iso)
     except Exception as exc:  # noqa: BLE001
         raise UsageError(f"--epoch: cannot read {epoch_iso!r} ({exc})") from None
-    cols = {k: [] for k in ("t", "tau", "slit", "att", "zeta", "day", "set", "tape", "row")}
-    per_tape = []
-    for n_tape, (path, tape) in enumerate(zip(args.tapes, tapes)):
-        if args.truth is not None:
-            rows, info = _moon_rows_from_truth(path, tape, args.truth[n_tape], sensor)
-        else:
-            rows, info = _moon_rows_from_tape(path, tape, config)
-        per_tape.append({"tape": path, "n_moon": len(rows), **{k: v for k, v in info.items()
-                                                                 if k not in ("attitude_from", "labels_from")}})
+    cols = {k: [] for k in ("t", "tau", "slit", "att", "zeta", "day", "set", "row", "tape")}
+    for n_tape, path, tape, rows in tape_rows:
         t_tape = []
         for i, slit, sid, att in rows:
             t_tape.append(tape.t[i] + 0.5 * tape.width[i])
@@ -429,28 +496,33 @@ def cmd_navigate(args) -> int:
             cols["zeta"].append(sensor.half_width_rad(att[ATTITUDE_KEYS.index("sigma_deg")]))
             cols["day"].append(tape.epoch[:10])
             cols["set"].append(n_tape * 100000 + sid)
+            cols["row"].append((path, i, sid))
             cols["tape"].append(n_tape)
-            cols["row"].append(int(i))
         cols["t"].extend(t_tape)
         if t_tape:
             cols["tau"].extend(tdb_seconds_after(epoch, time_from_utc(tape.epoch, np.asarray(t_tape))))
     if len(cols["t"]) < 7:
-        raise InputError(args.tapes[0], None, f"only {len(cols['t'])} labelled Moon egress transits")
+        raise InputError(tape_rows[0][1], None, f"only {len(cols['t'])} labelled Moon egress transits")
     obs = N.NavObservations(cols["t"], cols["tau"], cols["slit"], np.asarray(cols["att"]), cols["zeta"], cols["day"],
                             cols["set"], args.sigma_us)
     if np.min(obs.tau_s) < 0:
         raise UsageError(f"--epoch {epoch_iso} is after the first transit")
     if start is None:
         start = geostationary_state(epoch, config.spacecraft.longitude_deg)
+    reject_k = args.reject_k if args.reject_k and args.reject_k > 0 else None
     sol = N.solve_orbit(obs, start, epoch, estimate_corrections=args.corrections,
-                        correction_apriori_us=args.correction_apriori_us, arc_extension=args.arc_extension)
+                        correction_apriori_us=args.correction_apriori_us, arc_extension=args.arc_extension,
+                        reject_k=reject_k, reject_passes=MOON_REJECT_PASSES, max_iterations=args.max_iterations)
+    report = _orbit_report(args, sol, obs, cols["row"], reject_k, rejected_sets, skipped)
+    warnings, outliers = report["warnings"], report["moon_outliers"]["rejected"]
     source = "truth" if args.truth is not None else None
     extra = {"labels_from": source or "identification", "attitude_from": source or "stars (batch per set)",
              "tapes": list(args.tapes), "a_priori_state": start.tolist(),
              "arc_tdb_s": [0.0, float(np.max(obs.tau_s))]}
     if args.truth is None:
         extra["per_tape"] = per_tape
-    extra["egress_residuals"] = egress_residuals(sol, obs, cols["tape"], cols["row"])
+    extra["report"] = report
+    extra["egress_residuals"] = egress_residuals(sol, obs, cols["tape"], [r[1] for r in cols["row"]])
     doc = orbit_document(sol, epoch_iso, extra=extra)
     write_text(args.out, json.dumps(doc, indent=1) + "\n")
     if not args.quiet:
@@ -459,29 +531,40 @@ def cmd_navigate(args) -> int:
             for pt in per_tape:
                 n_ok = sum(1 for x in pt["sets"] if x["status"] == "solved")
                 print(f"navigate: {pt['tape']}: {pt['identification']}, {n_ok} of {len(pt['sets'])} set attitudes "
-                      f"from the stars, {pt['n_moon']} Moon egresses", file=sys.stderr)
-        print(f"navigate: {sol.n_used} Moon transits on {len(set(obs.day))} days, rms {sol.rms_residual_us:.2f} us, "
-              f"{sol.iterations} iterations, {'converged' if sol.converged else 'NOT converged: ' + sol.reason}, "
-              f"{sol.elapsed_s:.1f} s", file=sys.stderr)
+                      f"from the stars accepted, {pt['n_moon']} Moon egresses", file=sys.stderr)
+        print(f"navigate: {sol.n_used} Moon transits on {len(set(obs.day))} days ({len(outliers)} rejected beyond "
+              f"{'-' if reject_k is None else f'{reject_k:g}'} x rms), rms {sol.rms_residual_us:.2f} us, variance "
+              f"factor {sol.variance_factor:.3f}, {sol.iterations} iterations, "
+              f"{'converged' if sol.converged else 'NOT converged: ' + sol.reason}, {sol.elapsed_s:.1f} s",
+              file=sys.stderr)
         print(f"  r = {np.array2string(sol.state[:3], precision=3)} km  sigma {np.array2string(s[:3], precision=3)} km",
               file=sys.stderr)
         print(f"  v = {np.array2string(sol.state[3:6], precision=6)} km/s sigma {np.array2string(s[3:6], precision=6)}",
               file=sys.stderr)
+    for w in warnings:
+        print(f"navigate: warning: {w}", file=sys.stderr)
+    if not sol.converged:
+        print(f"navigate: error: the orbit did not converge ({sol.reason}) after {sol.iterations} iterations; "
+              f"no output written", file=sys.stderr)
+        return EXIT_FAILURE
     return EXIT_OK
 
 
 def egress_residuals(sol, obs, tape_index, row_index) -> dict:
     """The optional ``egress_residuals`` block of ``spintrack-orbit/1`` (docs/formats.md): per Moon egress
-    the tape (index into ``tapes``) and its 0-based data row, the day, the slit, the data set on its tape,
-    the TDB seconds after the epoch and the post-fit residual (measured + correction - computed, us)
-    at the solution, with the a-priori timing sigma: what ``spintrack report`` draws."""
+    the fit used (the rejected ones are in ``report.moon_outliers``) the tape (index into ``tapes``) and
+    its 0-based data row, the day, the slit, the data set on its tape, the TDB seconds after the epoch and
+    the post-fit residual (measured + correction - computed, us) at the solution, with the a-priori timing
+    sigma: what ``spintrack report`` draws."""
     import numpy as np
 
     res = np.asarray(sol.residuals_us, dtype=float)
-    return {"sigma_us": float(obs.sigma_us), "tape": [int(k) for k in tape_index], "row": [int(k) for k in row_index],
-            "day": [str(d) for d in obs.day], "slit": [int(s) for s in obs.slit],
-            "set": [int(k) % 100000 for k in obs.set_key], "tau_tdb_s": [float(t) for t in obs.tau_s],
-            "residual_us": [float(r) for r in res]}
+    used = np.ones(len(res), dtype=bool) if sol.used is None else np.asarray(sol.used, dtype=bool)
+    keep = np.flatnonzero(used)
+    return {"sigma_us": float(obs.sigma_us), "tape": [int(tape_index[j]) for j in keep],
+            "row": [int(row_index[j]) for j in keep], "day": [str(obs.day[j]) for j in keep],
+            "slit": [int(obs.slit[j]) for j in keep], "set": [int(obs.set_key[j]) % 100000 for j in keep],
+            "tau_tdb_s": [float(obs.tau_s[j]) for j in keep], "residual_us": [float(res[j]) for j in keep]}
 
 
 def orbit_document(sol, epoch_iso, extra=None) -> dict:
