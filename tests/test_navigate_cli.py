@@ -124,7 +124,15 @@ def test_orbit_files_carry_the_egress_residuals(arc):
         r = np.array(res["residual_us"])
         assert r.size == doc["n_used"] == len(res["slit"]) == len(res["row"])
         assert np.sqrt(np.mean(r ** 2)) == pytest.approx(doc["rms_residual_us"], rel=1e-12)
-        assert np.sum((r / res["sigma_us"]) ** 2) / (r.size - 6) == pytest.approx(doc["variance_factor"], rel=1e-9)
+        s2 = np.sum((r / res["sigma_us"]) ** 2) / (r.size - 6)
+        cut = doc["report"]["moon_outliers"]
+        if cut["n_rejected"] == 0:
+            assert s2 == pytest.approx(doc["variance_factor"], rel=1e-9)
+        else:   # issue 15: the kept residuals are a normal truncated at the threshold, of variance v c(T / sqrt v)
+            from scipy.stats import truncnorm
+
+            v, k = doc["variance_factor"], cut["threshold_us"] / res["sigma_us"] / np.sqrt(doc["variance_factor"])
+            assert v * truncnorm(-k, k).var() == pytest.approx(s2, rel=1e-9)
         rows = [json.load(open(t))["rows"] for t in truths]
         for k, i, s, d in zip(res["tape"], res["row"], res["slit"], res["day"]):
             assert rows[k][i]["source"] == "Moon" and rows[k][i]["slit"] == s, (k, i)
