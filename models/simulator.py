@@ -122,6 +122,7 @@ class Simulation:
     t_true: np.ndarray      # per row: noise-free event time (NaN for noise)
     truth: dict             # spintrack-truth/1 body without the rows
     transits: dict = field(default_factory=dict)   # every crossing, detected or not
+    blend: list = field(default_factory=list)      # per row: the merged sources (brightest first) of a blend, or None
 
     def __len__(self) -> int:
         return len(self.t)
@@ -242,7 +243,8 @@ def simulate(scenario: Scenario, seed: int, progress=None) -> Simulation:
         brightness = np.clip(1.0 + 0.12 * (scenario.detection.m50_mag - m_eff), 0.6, 2.0)
         width = tr["width_s"][idx] * brightness * (1.0 + scenario.pulse_width_scatter * rng.standard_normal(idx.size))
         pulses = {"t": t_meas, "width": np.abs(width), "source": [names[s] for s in tr["source"][idx]],
-                  "slit": tr["slit"][idx], "t_true": t_true, "mag": m_eff}
+                  "slit": tr["slit"][idx], "t_true": t_true, "mag": m_eff, "blend": [None] * idx.size}
+        pulses = _merge_blends(pulses, tr["width_s"][idx], tr["source"][idx], t_true + shift)
 
         # the Moon: trailing-edge egress (Chapter 2 E, eq. 1)
         if scenario.moon:
@@ -253,6 +255,7 @@ def simulate(scenario: Scenario, seed: int, progress=None) -> Simulation:
                     pulses[key] = np.concatenate([pulses[key], moon_rows[key]])
                 pulses["slit"] = np.concatenate([pulses["slit"], moon_rows["slit"]])
                 pulses["source"] = pulses["source"] + ["Moon"] * len(moon_rows["t"])
+                pulses["blend"] = pulses["blend"] + [None] * len(moon_rows["t"])
 
         pulses = _merge_conflicts(pulses)
         n_pulse = len(pulses["t"])
@@ -280,6 +283,7 @@ def simulate(scenario: Scenario, seed: int, progress=None) -> Simulation:
         kind = np.array(["pulse"] * (n_pulse + n_noise) + ["sun"] * len(t_sun))
         width_all = np.concatenate([pulses["width"], w_noise, np.full(len(t_sun), np.nan)])
         source_all = pulses["source"] + [None] * n_noise + ["Sun"] * len(t_sun)
+        blend_all = pulses["blend"] + [None] * (n_noise + len(t_sun))
         slit_all = np.concatenate([pulses["slit"], np.zeros(n_noise + len(t_sun), dtype=int)])
         ttrue_all = np.concatenate([pulses["t_true"], np.full(n_noise, np.nan), t_sun_true])
         columns["set"].append(np.full(len(order), set_number))
@@ -288,6 +292,7 @@ def simulate(scenario: Scenario, seed: int, progress=None) -> Simulation:
         columns["width"].append(width_all[order])
         columns["amplitude"].append(np.full(len(order), np.nan))
         columns["source"].extend([source_all[i] for i in order])
+        columns.setdefault("blend", []).extend([blend_all[i] for i in order])
         columns["slit"].append(slit_all[order])
         columns["t_true"].append(ttrue_all[order])
         columns.setdefault("moon_in_field", []).append(moon_in_field)
@@ -316,7 +321,8 @@ def simulate(scenario: Scenario, seed: int, progress=None) -> Simulation:
     }
     return Simulation(epoch=scenario.epoch, set_id=cat("set", np.int64), t=cat("t", float), kind=cat("kind"),
                       width=cat("width", float), amplitude=cat("amplitude", float), source=columns["source"],
-                      slit=cat("slit", np.int64), t_true=cat("t_true", float), truth=truth, transits=transits)
+                      slit=cat("slit", np.int64), t_true=cat("t_true", float), truth=truth, transits=transits,
+                      blend=columns.get("blend", []))
 
 
 def _with_ra_dec(params: dict) -> dict:
@@ -327,6 +333,63 @@ def _with_ra_dec(params: dict) -> dict:
     out["ra_deg"], out["dec_deg"] = float(ra), float(dec)
     out["s0_deg"] = out["s0_deg"] % 360.0
     return out
+
+
+def blend_groups(t_true, slit, source, width_s):
+    """Group label per transit: transits of different sources on the same slit whose true times are closer
+    than the mean of their pulse widths (``width_s``: the rotational slit width over the crossing rate) share a
+    label, chained in time order (a pair within the width of a third joins it). Returns ``(label (N,), n)``."""
+    t_true = np.asarray(t_true, dtype=float)
+    n = t_true.size
+    label = np.arange(n)
+    if n < 2:
+        return label, n
+    order = np.lexsort((t_true, slit))
+    ts, ss, src, ws = t_true[order], np.asarray(slit)[order], np.asarray(source)[order], np.asarray(width_s)[order]
+    join = (ss[1:] == ss[:-1]) & (src[1:] != src[:-1]) & (ts[1:] - ts[:-1] < 0.5 * (ws[1:] + ws[:-1]))
+    run = np.concatenate([[0], np.cumsum(~join)])
+    label[order] = run
+    return label, int(run[-1]) + 1
+
+
+def _merge_blends(pulses: dict, width_s, source_index, t_event) -> dict:
+    """Detected transits of different sources on the same slit closer than the pulse width (:func:`blend_groups`)
+    make ONE pulse: at the flux-weighted mean (flux 10^(-0.4 m_eff)) of the members' times (``t_event``: true time
+    plus any timing bias; the recorded time adds the brightest member's timing noise, its true time is the weighted
+    mean of the true times), from the first member's leading edge to the last one's trailing edge, the brightest
+    member's source and magnitude of the summed flux; ``blend`` lists the members, brightest first. Nothing is
+    drawn from the generator here: a tape without blends is the same bit for bit."""
+    label, n_groups = blend_groups(pulses["t_true"], pulses["slit"], source_index, width_s)
+    if n_groups == label.size:
+        return pulses
+    flux = 10.0 ** (-0.4 * pulses["mag"])
+    noise = pulses["t"] - t_event
+    out = {k: [] for k in pulses}
+    for g in np.unique(label):
+        m = np.flatnonzero(label == g)
+        if m.size == 1:
+            i = int(m[0])
+            for k in pulses:
+                out[k].append(pulses[k][i])
+            continue
+        m = m[np.argsort(-flux[m], kind="stable")]                    # brightest first
+        w = flux[m] / flux[m].sum()
+        b = int(m[0])
+        out["t_true"].append(float(np.sum(w * pulses["t_true"][m])))
+        out["t"].append(float(np.sum(w * t_event[m]) + noise[b]))
+        lead = np.min(pulses["t"][m] - 0.5 * pulses["width"][m])
+        trail = np.max(pulses["t"][m] + 0.5 * pulses["width"][m])
+        out["width"].append(float(trail - lead))
+        out["source"].append(pulses["source"][b])
+        out["slit"].append(int(pulses["slit"][b]))
+        out["mag"].append(float(-2.5 * np.log10(flux[m].sum())))
+        out["blend"].append(tuple(pulses["source"][int(i)] for i in m))
+    order = np.argsort(np.asarray(out["t"]), kind="stable")
+    res = {}
+    for k, v in out.items():
+        res[k] = [v[i] for i in order] if isinstance(pulses[k], list) else np.asarray(v)[order].astype(
+            np.asarray(pulses[k]).dtype)
+    return res
 
 
 def _merge_conflicts(pulses: dict) -> dict:

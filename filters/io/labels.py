@@ -53,3 +53,19 @@ def read_truth_labels(path, n_rows: int):
     if len(rows) != n_rows:
         raise InputError(path, None, f"truth has {len(rows)} rows, the tape {n_rows}")
     return [r.get("source") for r in rows], np.asarray([r.get("slit") or 0 for r in rows], dtype=np.int64)
+
+
+def read_truth_blends(path, n_rows: int):
+    """``(n_rows,)`` bool: the rows a ``spintrack-truth/1`` document marks as blends (the optional row key
+    ``blend``, the merged sources); a document written before the key existed has none."""
+    import numpy as np
+
+    from spintrack.models.errors import InputError, read_json
+
+    doc = read_json(path)
+    if not isinstance(doc, dict) or doc.get("format") != "spintrack-truth/1" or not isinstance(doc.get("rows"), list):
+        raise InputError(path, None, "not a spintrack-truth/1 document with rows")
+    rows = doc["rows"]
+    if len(rows) != n_rows:
+        raise InputError(path, None, f"truth has {len(rows)} rows, the tape {n_rows}")
+    return np.asarray([bool(r.get("blend")) for r in rows], dtype=bool)

@@ -24,6 +24,9 @@ def truth_document(sim) -> dict:
     doc = dict(sim.truth)
     doc["rows"] = [{"source": s, "slit": (int(sl) if sl else None), "t_true": (None if t != t else float(t))}
                    for s, sl, t in zip(sim.source, sim.slit, sim.t_true)]
+    for row, members in zip(doc["rows"], getattr(sim, "blend", None) or ()):
+        if members:                               # optional key, only on blended rows (formats.md section 3)
+            row["blend"] = list(members)
     return doc
 
 
