@@ -244,7 +244,8 @@ def simulate(scenario: Scenario, seed: int, progress=None) -> Simulation:
         width = tr["width_s"][idx] * brightness * (1.0 + scenario.pulse_width_scatter * rng.standard_normal(idx.size))
         pulses = {"t": t_meas, "width": np.abs(width), "source": [names[s] for s in tr["source"][idx]],
                   "slit": tr["slit"][idx], "t_true": t_true, "mag": m_eff, "blend": [None] * idx.size}
-        pulses = _merge_blends(pulses, tr["width_s"][idx], tr["source"][idx], t_true + shift)
+        pulses = _merge_blends(pulses, idx, tr, names, scenario.detection.effective_magnitude(
+            mags[tr["source"]], tr["off_axis_deg"]), bias)
 
         # the Moon: trailing-edge egress (Chapter 2 E, eq. 1)
         if scenario.moon:
@@ -352,38 +353,51 @@ def blend_groups(t_true, slit, source, width_s):
     return label, int(run[-1]) + 1
 
 
-def _merge_blends(pulses: dict, width_s, source_index, t_event) -> dict:
-    """Detected transits of different sources on the same slit closer than the pulse width (:func:`blend_groups`)
-    make ONE pulse: at the flux-weighted mean (flux 10^(-0.4 m_eff)) of the members' times (``t_event``: true time
-    plus any timing bias; the recorded time adds the brightest member's timing noise, its true time is the weighted
-    mean of the true times), from the first member's leading edge to the last one's trailing edge, the brightest
-    member's source and magnitude of the summed flux; ``blend`` lists the members, brightest first. Nothing is
-    drawn from the generator here: a tape without blends is the same bit for bit."""
-    label, n_groups = blend_groups(pulses["t_true"], pulses["slit"], source_index, width_s)
-    if n_groups == label.size:
+def _merge_blends(pulses: dict, idx, tr: dict, names: list, m_eff, bias: dict) -> dict:
+    """Transits of different sources on the same slit closer than the pulse width (:func:`blend_groups` over
+    every transit ``tr``, detected or not: the light of both is in the pulse) make ONE pulse when any of them is
+    detected (``idx``, the detected transits, the rows of ``pulses``): at the flux-weighted mean (flux
+    10^(-0.4 m_eff)) of the members' times (true time plus any timing ``bias``; the recorded time adds the
+    brightest detected member's timing noise, the true time is the weighted mean of the true times), from the
+    first member's leading edge to the last one's trailing edge (an undetected member: its nominal width), with
+    the brightest member's source and the magnitude of the summed flux; ``blend`` lists the members, brightest
+    first. Nothing is drawn from the generator here: a tape without blends is the same bit for bit."""
+    label, n_groups = blend_groups(tr["t"], tr["slit"], tr["source"], tr["width_s"])
+    if n_groups == label.size or idx.size == 0:
         return pulses
-    flux = 10.0 ** (-0.4 * pulses["mag"])
-    noise = pulses["t"] - t_event
+    size = np.bincount(label, minlength=n_groups)
+    det_label = label[idx]
+    if np.all(size[det_label] == 1):
+        return pulses
+    flux_all = 10.0 ** (-0.4 * np.asarray(m_eff, dtype=float))
+    shift = np.array([bias.get((names[s], int(sl)), 0.0) for s, sl in zip(tr["source"], tr["slit"])])
+    row_of = np.full(label.size, -1)
+    row_of[idx] = np.arange(idx.size)
+    noise = pulses["t"] - (pulses["t_true"] + shift[idx])
     out = {k: [] for k in pulses}
-    for g in np.unique(label):
-        m = np.flatnonzero(label == g)
-        if m.size == 1:
-            i = int(m[0])
+    done = set()
+    for r in range(idx.size):
+        g = int(det_label[r])
+        if size[g] == 1:
             for k in pulses:
-                out[k].append(pulses[k][i])
+                out[k].append(pulses[k][r])
             continue
-        m = m[np.argsort(-flux[m], kind="stable")]                    # brightest first
-        w = flux[m] / flux[m].sum()
-        b = int(m[0])
-        out["t_true"].append(float(np.sum(w * pulses["t_true"][m])))
-        out["t"].append(float(np.sum(w * t_event[m]) + noise[b]))
-        lead = np.min(pulses["t"][m] - 0.5 * pulses["width"][m])
-        trail = np.max(pulses["t"][m] + 0.5 * pulses["width"][m])
-        out["width"].append(float(trail - lead))
-        out["source"].append(pulses["source"][b])
-        out["slit"].append(int(pulses["slit"][b]))
-        out["mag"].append(float(-2.5 * np.log10(flux[m].sum())))
-        out["blend"].append(tuple(pulses["source"][int(i)] for i in m))
+        if g in done:
+            continue
+        done.add(g)
+        m = np.flatnonzero(label == g)
+        m = m[np.argsort(-flux_all[m], kind="stable")]                 # brightest first
+        w = flux_all[m] / flux_all[m].sum()
+        det = row_of[m] >= 0
+        b = int(row_of[m[det][0]])                                       # the brightest detected member
+        out["t_true"].append(float(np.sum(w * tr["t"][m])))
+        out["t"].append(float(np.sum(w * (tr["t"][m] + shift[m])) + noise[b]))
+        wid = np.where(det, pulses["width"][np.maximum(row_of[m], 0)], tr["width_s"][m])
+        out["width"].append(float(np.max(tr["t"][m] + 0.5 * wid) - np.min(tr["t"][m] - 0.5 * wid)))
+        out["source"].append(names[int(tr["source"][m[0]])])
+        out["slit"].append(int(tr["slit"][m[0]]))
+        out["mag"].append(float(-2.5 * np.log10(flux_all[m].sum())))
+        out["blend"].append(tuple(names[int(tr["source"][i])] for i in m))
     order = np.argsort(np.asarray(out["t"]), kind="stable")
     res = {}
     for k, v in out.items():

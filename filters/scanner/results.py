@@ -65,6 +65,11 @@ class TrackResult:
     smoothed: dict | None = None
     filter: Filter | None = None
     n_isolated: int = 0                  # rows isolated in time, left out (Tracker.isolated)
+    blend_rows: tuple = ()               # tape rows of the blended pulses left out (filters/scanner/blends.py)
+
+    @property
+    def n_blends(self) -> int:
+        return len(self.blend_rows)
 
     def sigma(self, smoothed=False) -> dict:
         P = self.smoothed_covariance if smoothed else self.covariance
@@ -101,7 +106,8 @@ def result_of(tracker, smooth: bool = False) -> TrackResult:
     res = TrackResult(layout=tracker.layout, kind=f.settings.kind, parameters=params, covariance=cov,
                       updates=f.updates, history=LazyHistory(f), events=tracker.events, n_pulses=tracker.n_pulses,
                       n_rows=tracker.n_rows, n_noise=tracker.n_noise, n_refresh=f.n_refresh, fixed=f.state.fixed,
-                      filter=f, n_isolated=tracker.n_isolated)
+                      filter=f, n_isolated=tracker.n_isolated,
+                      blend_rows=tuple(sorted(tracker.blend_rows)))
     if smooth and len(f.history["t"]) > 1:
         sm = rts_smooth(tracker.layout, f.history, f.settings.process)
         k = 1   # the first update (index 0 is the initial prior)

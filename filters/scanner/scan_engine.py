@@ -19,6 +19,7 @@ from typing import Sequence
 
 import numpy as np
 
+from spintrack.filters.scanner.blends import without_blends
 from spintrack.filters.scanner.candidates import set_candidates
 from spintrack.filters.scanner.kalman_kernel import PriorCov
 from spintrack.filters.scanner.measurement import PARAM_ORDER, linearise, parameter_vector
@@ -233,6 +234,11 @@ class ScanTracker:
                                                 self.width[idx])
         f.n_refresh += commit
         free_cols = tuple(PARAM_ORDER.index(k) for k in L.free)
+        if getattr(f.settings, "blend_test", True):       # blended pulses: neither updates nor clutter (blends.py)
+            idx, tp_all, cand = without_blends(self, f, p, lin.chain, t_ref, idx, tp_all, cand, free_cols, commit)
+            if idx.size == 0:
+                return None
+            N = idx.size
         parts, win_all, first_clutter_all, ncl, wstat, wnoise = self._set_passes(
             f, tp_all, cand, dirs, parameter_vector(p, lin.chain), t_ref, free_cols, tpred.size)
         cat = lambda k: parts[0][k] if len(parts) == 1 else np.concatenate([q_[k] for q_ in parts])  # noqa: E731

@@ -66,6 +66,7 @@ class FilterSettings:
     starve_scans: float = 3.0              # no association over this many spin periods while transits passed
     clutter_test: bool = True              # the best candidate must beat the measured clutter density
     width_test: bool = True                # pulse width joins the likelihood (learned per source/slit and for clutter)
+    blend_test: bool = True                # a pulse at a predicted blend (two sources, one slit) is not used
     min_source_posterior: float = 0.95     # a (source, slit) is used only while a pulse in its gate is its own
                                            # with at least this probability (its P_D against the clutter rate)
     ukf_alpha: float = 1e-3

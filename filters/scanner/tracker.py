@@ -108,6 +108,7 @@ class Tracker:
         self.first_t: dict = {}
         self.n_rows = self.n_pulses = self.n_sun = 0
         self.n_isolated = 0                 # rows isolated in time, left out (:meth:`isolated`)
+        self.blend_rows: set = set()        # tape rows of the pulses at a predicted blend, not used (blends.py)
         W = settings.divergence_window
         self.nis_hi = float(chi2.ppf(1.0 - settings.divergence_probability / 2, W)) / W
         self.nis_lo = float(chi2.ppf(settings.divergence_probability / 2, W)) / W
