@@ -353,7 +353,7 @@ def test_a_gap_in_the_data_is_not_a_divergence():
     """A 30 s gap from the middle of a data set into a later one (the issue's robustness case): no pulses arrive,
     so no filter can associate the transits predicted meanwhile. The engine must not diverge, and after the gap
     it must keep tracking as it does on a clean pass (tests/test_sequential.py's truth-recovery criteria): at least
-    95 % of its updates are the truth's star pulses, covering at least 90 % of the star pulses after the gap."""
+    95 % of its updates are the truth's star pulses, covering at least 90 % of the clean star pulses after the gap."""
     scenario = dataclasses.replace(load_scenario("ats3-day269"), n_sets=4)
     sim = simulate(scenario, 31)
     tape, cfg = simulation_to_tape(scenario, sim), load_config(CONFIG)
@@ -367,7 +367,9 @@ def test_a_gap_in_the_data_is_not_a_divergence():
     assert not diverged, diverged
     after = [u for u in res.updates if u.t > t_gap + 30.0]
     right = np.mean([src[keep[u.row]] == u.source and sl[keep[u.row]] == u.slit for u in after])
-    stars = sum(1 for i in keep if sim.t[i] > t_gap + 30.0 and src[i] and src[i].startswith("HIP "))
+    # the clean star pulses: a blend (two sources in one pulse) is left out by design (tests/test_blends.py)
+    stars = sum(1 for i in keep if sim.t[i] > t_gap + 30.0 and src[i] and src[i].startswith("HIP ")
+                and not sim.blend[i])
     assert right > 0.95, f"{right:.3f} of the updates after the gap match the truth labels"
     assert len(after) > 0.9 * stars, f"{len(after)} updates after the gap for {stars} star pulses"
 
