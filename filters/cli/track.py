@@ -270,7 +270,8 @@ def _callbacks(stream, view, engine, live):
 
 def _view_counts(view, engine, live):
     tr = engine.tr
-    view.set_counts(tr.n_pulses, tr.n_isolated, sum(live.dropped.values()) if live is not None else 0)
+    view.set_counts(tr.n_pulses, tr.n_isolated, sum(live.dropped.values()) if live is not None else 0,
+                    len(tr.blend_rows))
 
 
 def _display(view):
@@ -293,7 +294,8 @@ def solution_document(res, cons, epoch, config, layout, args, noise, dropped=Non
     """The ``spintrack-solution/1`` document of a :class:`spintrack.filters.scanner.results.TrackResult`
     (smoothed with ``--smooth``), its consistency block ``cons``, the engine and process noise, and a
     warning when the model does not fit the pulses. The rows left out are counted (only when there are any):
-    ``isolated_rows`` (isolated in time, :meth:`~spintrack.filters.scanner.tracker.Tracker.isolated`) and
+    ``isolated_rows`` (isolated in time, :meth:`~spintrack.filters.scanner.tracker.Tracker.isolated`), ``blends``
+    (pulses at a predicted blend of two sources on one slit, not used: :mod:`~spintrack.filters.scanner.blends`) and
     ``input_dropped`` (standard input's lines skipped, reason -> rows: ``dropped``, ``LiveRows.dropped``), each
     with a warning."""
     import numpy as np
@@ -338,6 +340,8 @@ def solution_document(res, cons, epoch, config, layout, args, noise, dropped=Non
     if res.n_isolated:
         doc["isolated_rows"] = int(res.n_isolated)
         warnings.append(f"{res.n_isolated} row(s) isolated in time left out (far from the rest of their data set)")
+    if res.n_blends:
+        doc["blends"] = int(res.n_blends)
     if dropped:
         doc["input_dropped"] = dict(sorted(dropped.items()))
         warnings.append(f"standard input: {dropped_text(dropped)}")

@@ -16,8 +16,8 @@ final line. The view shows:
   sparkline against their chi-square 95 % bounds
   (:func:`~spintrack.filters.estimation.consistency.mean_bounds95`), and the running mean of the window filling;
 * the counts: updates used (the current segment's, the solution's ``n_used``), noise (pulses that updated no
-  state, ``n_noise``), rejected input rows (isolated in time plus standard input's dropped lines); blends are not
-  modelled by the scan engine and not shown;
+  state, ``n_noise``), rejected input rows (isolated in time plus standard input's dropped lines), blends (pulses at a predicted blend of
+  two sources on one slit, left out: :mod:`~spintrack.filters.scanner.blends`);
 * divergences and re-acquisitions, the last events;
 * the latency from a pulse's arrival (its row read) to its update: final updates come when their data set ends,
   provisional ones (a set still arriving) when the input pauses.
@@ -103,6 +103,7 @@ class LiveView:
         self.n_provisional = 0
         self.n_pulses = 0
         self.n_isolated = 0
+        self.n_blends = 0
         self.n_dropped = 0
         self.divergences = 0
         self.reacquisitions = 0
@@ -173,11 +174,13 @@ class LiveView:
             self.events.append(f"t={float(e.get('t', math.nan)):.2f} s {kind}: {e.get('how', e.get('reason', ''))}")
             self.version += 1
 
-    def set_counts(self, n_pulses: int, n_isolated: int = 0, n_dropped: int = 0) -> None:
-        """The engine's counts: pulses of the data sets tracked, rows isolated in time, input lines dropped."""
+    def set_counts(self, n_pulses: int, n_isolated: int = 0, n_dropped: int = 0, n_blends: int = 0) -> None:
+        """The engine's counts: pulses of the data sets tracked, rows isolated in time, input lines dropped,
+        blended pulses left out."""
         with self._lock:
-            if (n_pulses, n_isolated, n_dropped) != (self.n_pulses, self.n_isolated, self.n_dropped):
-                self.n_pulses, self.n_isolated, self.n_dropped = int(n_pulses), int(n_isolated), int(n_dropped)
+            new = (int(n_pulses), int(n_isolated), int(n_dropped), int(n_blends))
+            if new != (self.n_pulses, self.n_isolated, self.n_dropped, self.n_blends):
+                self.n_pulses, self.n_isolated, self.n_dropped, self.n_blends = new
                 self.version += 1
 
     def finish(self, status: str = "done") -> None:
@@ -196,7 +199,8 @@ class LiveView:
             st, up, prov = self.state, self.last, self.provisional
             snap = {"status": self.status, "provisional": prov, "version": self.version,
                     "wall_s": self.clock() - self.started,
-                    "counts": {"used": self.n_used, "noise": max(self.n_pulses - self.n_updates, 0),
+                    "counts": {"used": self.n_used, "noise": max(self.n_pulses - self.n_updates - self.n_blends, 0),
+                               "blends": self.n_blends,
                                "rejected": self.n_isolated + self.n_dropped, "pulses": self.n_pulses,
                                "provisional": self.n_provisional},
                     "divergences": self.divergences, "reacquisitions": self.reacquisitions,
@@ -258,6 +262,7 @@ class LiveView:
 
         c = s["counts"]
         counts = Text(f"used {c['used']}   noise {c['noise']}   rejected {c['rejected']}   of {c['pulses']} pulses"
+                      + (f"   blends {c['blends']}" if c["blends"] else "")
                       f"   divergences {s['divergences']}   re-acquisitions {s['reacquisitions']}")
         lat = s["latency_s"]
         lt = Text("latency pulse -> update: " + ", ".join(
@@ -283,7 +288,8 @@ class LiveView:
         lat = s["latency_s"]["final"]
         parts = [f"spintrack: live: {s['status']}",
                  "t -" if s["t"] is None else f"t={s['t']:.3f} s set {s['set']}" + (" prov" if s["provisional"] else ""),
-                 f"used {c['used']} noise {c['noise']} rejected {c['rejected']}",
+                 f"used {c['used']} noise {c['noise']} rejected {c['rejected']}"
+                 + (f" blends {c['blends']}" if c["blends"] else ""),
                  f"div {s['divergences']} reacq {s['reacquisitions']}", nis,
                  "latency -" if lat is None else f"latency {lat * 1e3:.0f} ms"]
         for k in self.layout.free:

@@ -145,8 +145,8 @@ class Tracker:
 
     @property
     def n_noise(self) -> int:
-        """Pulses that updated no state (noise, untracked sources, rows of failed acquisitions)."""
-        return self.n_pulses - sum(len(s.filter.updates) for s in self.segments)
+        """Pulses that updated no state (noise, untracked sources, rows of failed acquisitions), blends apart."""
+        return self.n_pulses - sum(len(s.filter.updates) for s in self.segments) - len(self.blend_rows)
 
     # ------------------------------------------------------------------
     def _start(self, params, cov, t0, how, sources=None, counts=None):
