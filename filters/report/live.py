@@ -263,7 +263,7 @@ class LiveView:
         c = s["counts"]
         counts = Text(f"used {c['used']}   noise {c['noise']}   rejected {c['rejected']}   of {c['pulses']} pulses"
                       + (f"   blends {c['blends']}" if c["blends"] else "")
-                      f"   divergences {s['divergences']}   re-acquisitions {s['reacquisitions']}")
+                      + f"   divergences {s['divergences']}   re-acquisitions {s['reacquisitions']}")
         lat = s["latency_s"]
         lt = Text("latency pulse -> update: " + ", ".join(
             f"{name} {lat[key] * 1e3:.0f} ms" for name, key in (("last", "final"), ("median", "median"),
