@@ -122,6 +122,7 @@ class Simulation:
     t_true: np.ndarray      # per row: noise-free event time (NaN for noise)
     truth: dict             # spintrack-truth/1 body without the rows
     transits: dict = field(default_factory=dict)   # every crossing, detected or not
+    blend: list = field(default_factory=list)      # per row: the merged sources (brightest first) of a blend, or None
 
     def __len__(self) -> int:
         return len(self.t)
@@ -242,7 +243,9 @@ def simulate(scenario: Scenario, seed: int, progress=None) -> Simulation:
         brightness = np.clip(1.0 + 0.12 * (scenario.detection.m50_mag - m_eff), 0.6, 2.0)
         width = tr["width_s"][idx] * brightness * (1.0 + scenario.pulse_width_scatter * rng.standard_normal(idx.size))
         pulses = {"t": t_meas, "width": np.abs(width), "source": [names[s] for s in tr["source"][idx]],
-                  "slit": tr["slit"][idx], "t_true": t_true, "mag": m_eff}
+                  "slit": tr["slit"][idx], "t_true": t_true, "mag": m_eff, "blend": [None] * idx.size}
+        pulses = _merge_blends(pulses, idx, tr, names, scenario.detection.effective_magnitude(
+            mags[tr["source"]], tr["off_axis_deg"]), bias)
 
         # the Moon: trailing-edge egress (Chapter 2 E, eq. 1)
         if scenario.moon:
@@ -253,6 +256,7 @@ def simulate(scenario: Scenario, seed: int, progress=None) -> Simulation:
                     pulses[key] = np.concatenate([pulses[key], moon_rows[key]])
                 pulses["slit"] = np.concatenate([pulses["slit"], moon_rows["slit"]])
                 pulses["source"] = pulses["source"] + ["Moon"] * len(moon_rows["t"])
+                pulses["blend"] = pulses["blend"] + [None] * len(moon_rows["t"])
 
         pulses = _merge_conflicts(pulses)
         n_pulse = len(pulses["t"])
@@ -280,6 +284,7 @@ def simulate(scenario: Scenario, seed: int, progress=None) -> Simulation:
         kind = np.array(["pulse"] * (n_pulse + n_noise) + ["sun"] * len(t_sun))
         width_all = np.concatenate([pulses["width"], w_noise, np.full(len(t_sun), np.nan)])
         source_all = pulses["source"] + [None] * n_noise + ["Sun"] * len(t_sun)
+        blend_all = pulses["blend"] + [None] * (n_noise + len(t_sun))
         slit_all = np.concatenate([pulses["slit"], np.zeros(n_noise + len(t_sun), dtype=int)])
         ttrue_all = np.concatenate([pulses["t_true"], np.full(n_noise, np.nan), t_sun_true])
         columns["set"].append(np.full(len(order), set_number))
@@ -288,6 +293,7 @@ def simulate(scenario: Scenario, seed: int, progress=None) -> Simulation:
         columns["width"].append(width_all[order])
         columns["amplitude"].append(np.full(len(order), np.nan))
         columns["source"].extend([source_all[i] for i in order])
+        columns.setdefault("blend", []).extend([blend_all[i] for i in order])
         columns["slit"].append(slit_all[order])
         columns["t_true"].append(ttrue_all[order])
         columns.setdefault("moon_in_field", []).append(moon_in_field)
@@ -316,7 +322,8 @@ def simulate(scenario: Scenario, seed: int, progress=None) -> Simulation:
     }
     return Simulation(epoch=scenario.epoch, set_id=cat("set", np.int64), t=cat("t", float), kind=cat("kind"),
                       width=cat("width", float), amplitude=cat("amplitude", float), source=columns["source"],
-                      slit=cat("slit", np.int64), t_true=cat("t_true", float), truth=truth, transits=transits)
+                      slit=cat("slit", np.int64), t_true=cat("t_true", float), truth=truth, transits=transits,
+                      blend=columns.get("blend", []))
 
 
 def _with_ra_dec(params: dict) -> dict:
@@ -327,6 +334,76 @@ def _with_ra_dec(params: dict) -> dict:
     out["ra_deg"], out["dec_deg"] = float(ra), float(dec)
     out["s0_deg"] = out["s0_deg"] % 360.0
     return out
+
+
+def blend_groups(t_true, slit, source, width_s):
+    """Group label per transit: transits of different sources on the same slit whose true times are closer
+    than the mean of their pulse widths (``width_s``: the rotational slit width over the crossing rate) share a
+    label, chained in time order (a pair within the width of a third joins it). Returns ``(label (N,), n)``."""
+    t_true = np.asarray(t_true, dtype=float)
+    n = t_true.size
+    label = np.arange(n)
+    if n < 2:
+        return label, n
+    order = np.lexsort((t_true, slit))
+    ts, ss, src, ws = t_true[order], np.asarray(slit)[order], np.asarray(source)[order], np.asarray(width_s)[order]
+    join = (ss[1:] == ss[:-1]) & (src[1:] != src[:-1]) & (ts[1:] - ts[:-1] < 0.5 * (ws[1:] + ws[:-1]))
+    run = np.concatenate([[0], np.cumsum(~join)])
+    label[order] = run
+    return label, int(run[-1]) + 1
+
+
+def _merge_blends(pulses: dict, idx, tr: dict, names: list, m_eff, bias: dict) -> dict:
+    """Transits of different sources on the same slit closer than the pulse width (:func:`blend_groups` over
+    every transit ``tr``, detected or not: the light of both is in the pulse) make ONE pulse when any of them is
+    detected (``idx``, the detected transits, the rows of ``pulses``): at the flux-weighted mean (flux
+    10^(-0.4 m_eff)) of the members' times (true time plus any timing ``bias``; the recorded time adds the
+    brightest detected member's timing noise, the true time is the weighted mean of the true times), from the
+    first member's leading edge to the last one's trailing edge (an undetected member: its nominal width), with
+    the brightest member's source and the magnitude of the summed flux; ``blend`` lists the members, brightest
+    first. Nothing is drawn from the generator here: a tape without blends is the same bit for bit."""
+    label, n_groups = blend_groups(tr["t"], tr["slit"], tr["source"], tr["width_s"])
+    if n_groups == label.size or idx.size == 0:
+        return pulses
+    size = np.bincount(label, minlength=n_groups)
+    det_label = label[idx]
+    if np.all(size[det_label] == 1):
+        return pulses
+    flux_all = 10.0 ** (-0.4 * np.asarray(m_eff, dtype=float))
+    shift = np.array([bias.get((names[s], int(sl)), 0.0) for s, sl in zip(tr["source"], tr["slit"])])
+    row_of = np.full(label.size, -1)
+    row_of[idx] = np.arange(idx.size)
+    noise = pulses["t"] - (pulses["t_true"] + shift[idx])
+    out = {k: [] for k in pulses}
+    done = set()
+    for r in range(idx.size):
+        g = int(det_label[r])
+        if size[g] == 1:
+            for k in pulses:
+                out[k].append(pulses[k][r])
+            continue
+        if g in done:
+            continue
+        done.add(g)
+        m = np.flatnonzero(label == g)
+        m = m[np.argsort(-flux_all[m], kind="stable")]                 # brightest first
+        w = flux_all[m] / flux_all[m].sum()
+        det = row_of[m] >= 0
+        b = int(row_of[m[det][0]])                                       # the brightest detected member
+        out["t_true"].append(float(np.sum(w * tr["t"][m])))
+        out["t"].append(float(np.sum(w * (tr["t"][m] + shift[m])) + noise[b]))
+        wid = np.where(det, pulses["width"][np.maximum(row_of[m], 0)], tr["width_s"][m])
+        out["width"].append(float(np.max(tr["t"][m] + 0.5 * wid) - np.min(tr["t"][m] - 0.5 * wid)))
+        out["source"].append(names[int(tr["source"][m[0]])])
+        out["slit"].append(int(tr["slit"][m[0]]))
+        out["mag"].append(float(-2.5 * np.log10(flux_all[m].sum())))
+        out["blend"].append(tuple(names[int(tr["source"][i])] for i in m))
+    order = np.argsort(np.asarray(out["t"]), kind="stable")
+    res = {}
+    for k, v in out.items():
+        res[k] = [v[i] for i in order] if isinstance(pulses[k], list) else np.asarray(v)[order].astype(
+            np.asarray(pulses[k]).dtype)
+    return res
 
 
 def _merge_conflicts(pulses: dict) -> dict:

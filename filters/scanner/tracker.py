@@ -108,6 +108,7 @@ class Tracker:
         self.first_t: dict = {}
         self.n_rows = self.n_pulses = self.n_sun = 0
         self.n_isolated = 0                 # rows isolated in time, left out (:meth:`isolated`)
+        self.blend_rows: set = set()        # tape rows of the pulses at a predicted blend, not used (blends.py)
         W = settings.divergence_window
         self.nis_hi = float(chi2.ppf(1.0 - settings.divergence_probability / 2, W)) / W
         self.nis_lo = float(chi2.ppf(settings.divergence_probability / 2, W)) / W
@@ -144,8 +145,8 @@ class Tracker:
 
     @property
     def n_noise(self) -> int:
-        """Pulses that updated no state (noise, untracked sources, rows of failed acquisitions)."""
-        return self.n_pulses - sum(len(s.filter.updates) for s in self.segments)
+        """Pulses that updated no state (noise, untracked sources, rows of failed acquisitions), blends apart."""
+        return self.n_pulses - sum(len(s.filter.updates) for s in self.segments) - len(self.blend_rows)
 
     # ------------------------------------------------------------------
     def _start(self, params, cov, t0, how, sources=None, counts=None):
