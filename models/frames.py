@@ -158,6 +158,11 @@ def angular_separation_deg(u, v):
     """Angle between unit vectors (numerically safe for tiny angles)."""
     u = np.asarray(u, dtype=float)
     v = np.asarray(v, dtype=float)
-    cross = np.linalg.norm(np.cross(u, v), axis=-1)
+    # the cross product written out: np.cross costs ~30 us of axis bookkeeping per call, which the
+    # direct solution (Appendix III) pays thousands of times on single vectors
+    u, v = np.broadcast_arrays(u, v)
+    c = np.stack([u[..., 1] * v[..., 2] - u[..., 2] * v[..., 1], u[..., 2] * v[..., 0] - u[..., 0] * v[..., 2],
+                  u[..., 0] * v[..., 1] - u[..., 1] * v[..., 0]], axis=-1)
+    cross = np.sqrt(np.sum(c * c, axis=-1))
     dot = np.sum(u * v, axis=-1)
     return np.degrees(np.arctan2(cross, dot))

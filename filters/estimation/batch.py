@@ -139,8 +139,17 @@ class BatchSolution:
 
 
 # ------------------------------------------------------------------ solver core
-def _gauss_newton(ev: Evaluator, x0, weights, max_iter, xtol, rcond, roundoff=1e-9):
-    """Weighted GN with an LM safeguard. Returns (x, r, J, iterations, converged, reason).
+def _gauss_newton(ev: Evaluator, x0, weights, max_iter, xtol, rcond, roundoff=1e-9, reweight=None):
+    """Weighted GN with an LM safeguard. Returns (x, r, J, iterations, converged, reason, weights).
+
+    ``reweight(r, weights) -> new weights or None`` (optional): the rejection of
+    :func:`solve` done inside the iterations instead of a converged solve per
+    rejection pass. It is called at the current point once a step is within
+    one formal sigma in every component (the linear regime: the residuals
+    there differ from those at the minimum by much less than their noise);
+    when it changes the weights the cost is recomputed at the same point and
+    the iterations go on (no new evaluation); convergence needs a small step
+    under weights that no longer change.
 
     A step is accepted when the cost decreases, or when the decrease the
     linear model predicts is below ``roundoff`` x cost: the cost of ~1,000
@@ -179,17 +188,32 @@ def _gauss_newton(ev: Evaluator, x0, weights, max_iter, xtol, rcond, roundoff=1e
                 accepted = True
                 break
             lam = max(lam * 10.0, 1e-8)
-        small = bool(np.all(np.abs(delta) <= xtol * np.where(sig > 0, sig, np.inf))) if delta.size else True
+        sig_ok = np.where(sig > 0, sig, np.inf)
+        small = bool(np.all(np.abs(delta) <= xtol * sig_ok)) if delta.size else True
+        linear = bool(np.all(np.abs(delta) <= sig_ok)) if delta.size else True
         if not accepted:
+            if reweight is not None:
+                new_w = reweight(r, weights)
+                if new_w is not None:
+                    weights = new_w
+                    cost = 0.5 * float(np.sum((weights * r) ** 2))
+                    lam = 0.0
+                    continue
             converged = small
             reason = "steps below tolerance" if small else "step rejected (cost does not decrease)"
             break
         x, r, J, cost = x_new, r_new, J_new, cost_new
         lam = lam / 10.0 if lam > 1e-8 else 0.0
+        if reweight is not None and linear:
+            new_w = reweight(r, weights)
+            if new_w is not None:
+                weights = new_w
+                cost = 0.5 * float(np.sum((weights * r) ** 2))
+                continue
         if small:
             converged, reason = True, f"steps below {xtol:g} sigma"
             break
-    return x, r, J, it, converged, reason
+    return x, r, J, it, converged, reason, weights
 
 
 def _truncation_variance(k_sigma: float) -> float:
@@ -263,15 +287,36 @@ def solve(observations: Observations, params0: Mapping, free: Sequence[str], mod
             sub_problem = problem if used.all() else subproblem(problem, obs, used)
             ev = Evaluator(sub_problem, sub, newton_steps)
             w = np.full(len(sub), 1.0 / sigma_s) if not per_row else 1.0 / row_sigma[used]
-            x, r_used, J, it, converged, reason = _gauss_newton(ev, x, w, max_iter, xtol, rcond)
+            x, r_used, J, it, converged, reason, _ = _gauss_newton(ev, x, w, max_iter, xtol, rcond)
             full_ev = Evaluator(problem, obs, newton_steps)
             r_all = full_ev.residuals_and_jacobian(x)[0]  # same compiled kernel as the iterations
         else:
             # rejected rows keep their place with zero weight: the row buckets of the compiled
-            # kernels do not change between rejection passes
+            # kernels do not change between rejection passes, and the rejection runs inside the
+            # iterations (_gauss_newton's reweight), not as one converged solve per pass
+            state = {"passes": 0, "threshold": None}
+
+            def reweight(r, w_cur):
+                if reject_k is None or state["passes"] >= reject_passes:
+                    return None
+                cur = w_cur > 0
+                z = r / row_sigma
+                rms = float(np.sqrt(np.mean(z[cur] ** 2)))
+                new = cur & (np.abs(z) <= reject_k * rms)
+                if new.sum() == cur.sum():
+                    return None
+                state["passes"] += 1
+                state["threshold"] = reject_k * rms
+                return np.where(new, 1.0 / row_sigma, 0.0)
+
             w_all = np.where(used, 1.0 / row_sigma, 0.0)
-            x, r_all, J_all, it, converged, reason = _gauss_newton(full_ev, x, w_all, max_iter, xtol, rcond)
+            x, r_all, J_all, it, converged, reason, w_all = _gauss_newton(full_ev, x, w_all, max_iter, xtol, rcond,
+                                                                         reweight=reweight)
+            used = w_all > 0
+            threshold = state["threshold"]
             J, w = J_all[used], w_all[used]
+            total_iter += it
+            break
         total_iter += it
         if reject_k is None or passes >= reject_passes:
             break

@@ -150,6 +150,7 @@ class Evaluator:
 
         self.p = problem
         self.n = len(obs)
+        self._shared_fixed = None
         gr = problem.group_of_row
         t_rel = obs.t - problem.t_ref[gr]
         self.parts = []
@@ -170,17 +171,21 @@ class Evaluator:
                                pad_rows(gr[idx], size), idx))
 
     def _args(self, x, part):
-        from spintrack.models.jaxconfig import jnp
-
+        # numpy leaves (0-d float64 for scalars): jit converts them on the call, which costs a few
+        # microseconds per leaf, where a jnp.asarray per leaf is a dispatch of its own (~0.1 ms);
+        # the fixed shared values do not change between calls and are converted once
         _, rows, group, _ = part
         xs, chain = self.p.split(x)
         per_row = chain[group]
-        shared = {k: jnp.asarray(float(self.p.params0[k])) for k in self.p.shared_fixed}
-        chain_rows = {k: jnp.asarray(per_row[:, i]) for k, i in self.p.chain_index.items()}
+        if self._shared_fixed is None:
+            from spintrack.models.jaxconfig import jnp
+
+            self._shared_fixed = {k: jnp.asarray(float(self.p.params0[k])) for k in self.p.shared_fixed}
+        chain_rows = {k: np.ascontiguousarray(per_row[:, i]) for k, i in self.p.chain_index.items()}
+        free = {k: np.asarray(v, dtype=np.float64) for k, v in xs.items()}
         if not self.slit:
-            return (shared, {k: jnp.asarray(v) for k, v in xs.items()}, chain_rows) + rows
-        shared.update({k: jnp.asarray(v) for k, v in xs.items()})
-        return (shared, chain_rows) + rows
+            return (self._shared_fixed, free, chain_rows) + rows
+        return ({**self._shared_fixed, **free}, chain_rows) + rows
 
     def residuals(self, x) -> np.ndarray:
         r = np.zeros(self.n)

@@ -125,13 +125,18 @@ def axis_from_dots(M_inv, a, b, c):
     return p / np.linalg.norm(p)
 
 
+def _cross3(a, b):
+    """a x b of two 3-vectors (np.cross's axis bookkeeping costs more than the product)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
 def separation_about_deg(p, s, e):
     """Azimuth of e minus azimuth of s about p (right-handed), in [0, 360)."""
     p = np.asarray(p, dtype=float) / np.linalg.norm(p)
     ref = np.array([1.0, 0.0, 0.0]) if abs(p[0]) < 0.9 else np.array([0.0, 1.0, 0.0])
-    u = np.cross(p, ref)
+    u = _cross3(p, ref)
     u /= np.linalg.norm(u)
-    v = np.cross(p, u)
+    v = _cross3(p, u)
     az = lambda x: np.degrees(np.arctan2(x @ v, x @ u))  # noqa: E731
     return (az(e) - az(s)) % 360.0
 
@@ -166,7 +171,7 @@ def _candidates(data: RotationData, min_sun_earth_deg: float):
     sep_se = float(angular_separation_deg(s, e))
     if min(sep_se, 180.0 - sep_se) < min_sun_earth_deg:
         reasons.append(f"Sun and Earth {sep_se:.2f} deg apart: s x e too small, M singular")
-    cross = np.cross(s, e)
+    cross = _cross3(s, e)
     d = cross / np.linalg.norm(cross)
     M_inv = np.linalg.inv(np.vstack([s, e, d]))
     a = float(np.sqrt(np.clip(1.0 - data.sun_cos**2, 0.0, 1.0)))

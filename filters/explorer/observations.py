@@ -51,6 +51,7 @@ MAX_CLASSIFICATION_PASSES = 6
 # rejection in the classification passes
 ROBUST_K = 3.0
 ROBUST_PASSES = 6
+RIVAL_ITERATIONS = 4            # Gauss-Newton steps of a rival start's base fit (_best_start)
 # Convergence: steps below 1e-3 sigma. The terminator residual (a maximum over a 64-point circle refined
 # by a parabola) is only piecewise smooth at the ~1 us level, 2e-4 of a 5 ms edge sigma; batch's 1e-8
 # sigma (made for ATS-III's smooth slit residuals) is not reachable.
@@ -329,10 +330,13 @@ def initial_approximation(data: SunEarthTape, config, window_s: float = DIRECT_W
     def earth_at(t):
         return np.array([np.interp(t, te, de[:, i]) for i in range(3)])
 
+    # the calibration's inverse of every spike in one call (per spike, eager jax costs ~1 ms each)
+    t_spk, a_spk = data.t_sun[sel_s], data.amplitude[sel_s]
+    k_spk = dict(zip(t_spk.tolist(), np.asarray(cos_from_amplitude(cal, t_spk, a_spk)).tolist()))
     rots = rotation_data_from_events(
-        {"t": data.t_sun[sel_s], "amplitude": data.amplitude[sel_s]},
+        {"t": t_spk, "amplitude": a_spk},
         {"t": te, "kind": data.earth_kind[sel_e]}, rate, sun_at, earth_at,
-        lambda t, A: float(cos_from_amplitude(cal, t, A)),
+        lambda t, A: k_spk[float(t)],
         field_radius_deg=config.sensor.earth_field_radius_deg)
     if not rots:
         raise InputError("<tape>", None, "no rotation with a sun spike followed by a complete earth pulse: "
@@ -394,13 +398,18 @@ def _best_start(init, data, config, model, xtol, use_amplitudes, **solve_kw) -> 
         return init.params
     base = ["xi1_deg", "xi2_deg", "s0_deg", "sdot_deg_s"]
     best, best_cost = init.params, None
-    for p0 in [init.params] + list(init.alternatives):
+    for n, p0 in enumerate([init.params] + list(init.alternatives)):
+        # a rival gets RIVAL_ITERATIONS Gauss-Newton steps: from the right axis (~1 deg off) the fit is
+        # converged by then (quadratic convergence); a false reflection crawls (34 steps seen) and its
+        # cost after a few steps is already far above the direct solution's
+        kw = dict(solve_kw, max_iter=min(solve_kw.get("max_iter", batch.MAX_ITERATIONS), RIVAL_ITERATIONS)) \
+            if n else solve_kw
         channels, _ = classify_earth_edges(p0, data, model)
         obs = build_observations(data, config, channels, use_amplitudes)
         obs = obs.select(obs.kind != observations.KIND_EARTH_TERMINATOR)
         try:
             sol = batch.solve(obs, p0, base, model=model, reject_k=ROBUST_K, reject_passes=ROBUST_PASSES,
-                              xtol=xtol, **solve_kw)
+                              xtol=xtol, **kw)
         except (ValueError, np.linalg.LinAlgError):
             continue
         cost = _robust_cost(sol, np.asarray(obs.sigma))
