@@ -109,6 +109,31 @@ class ExplorerSpin:
         return np.asarray(cls.matrix(p, np.asarray(t, dtype=float)))[..., 0, :]
 
 
+class FlatExplorerSpin(ExplorerSpin):
+    """:class:`ExplorerSpin` without nutation and roll: ``M = R3(s) H(xi(t))`` (R1(0) = I and
+    R3(s - phi) R3(phi) = R3(s)). The same matrix in a smaller jax graph (compiles and runs
+    faster); the batch and the sequential filters evaluate their kernels with it when nutation
+    and roll are fixed at zero (:func:`flat_if_possible`)."""
+
+    name = "explorer-spin-flat"
+
+    @classmethod
+    def matrix(cls, p: Mapping, t):
+        xi1, xi2 = cls.xi_deg(p, t)
+        return R_matrix(cls.azimuth_deg(p, t)) @ H_matrix(xi1, xi2)
+
+
+NUTATION_ROLL = ("nutation_deg", "roll_deg", "roll_amplitude_deg")
+
+
+def flat_if_possible(model, fixed: Mapping, free=()):
+    """:class:`FlatExplorerSpin` for :class:`ExplorerSpin` when the nutation and roll amplitudes
+    are not free and zero in ``fixed``, else ``model``."""
+    if model is not ExplorerSpin or any(k in free for k in NUTATION_ROLL):
+        return model
+    return FlatExplorerSpin if all(float(fixed.get(k, 0.0)) == 0.0 for k in NUTATION_ROLL) else model
+
+
 def precession_rate_deg_day(p: Mapping):
     """Angular speed of p on the sky: sqrt((xi1dot cos xi2)^2 + xi2dot^2) (the
     partials of k3 by xi1 and xi2 are orthogonal with norms cos xi2 and 1)."""

@@ -30,7 +30,11 @@ from spintrack.filters.estimation.parameters import (CHAINS, _shift_matrix, _tay
                                                      model_defaults, model_parameters)
 from spintrack.filters.estimation.residual_kernels import _kernels, _kernels_sun_earth
 from spintrack.models.attitude import FixedAxis
+from spintrack.models.attitude_explorer import flat_if_possible
 from spintrack.models.sensors.base import bucket_size, pad_rows
+
+
+SUN_EARTH_BUCKET_STEPS = 4
 
 
 class Problem:
@@ -162,12 +166,16 @@ class Evaluator:
                     jnp.asarray(pad_rows(obs.slit - 1, size)), jnp.asarray(pad_rows(obs.target, size)))
             self.parts.append((_kernels(problem.model, newton_steps), rows, pad_rows(gr, size), idx))
             return
+        # the same matrix in a smaller graph when nutation and roll are fixed at zero
+        kernel_model = flat_if_possible(problem.model, problem.params0, problem.free)
         for kind in np.unique(obs.kind):
             idx = np.flatnonzero(obs.kind == kind)
-            size = bucket_size(idx.size)
+            # quarter-octave buckets: a sun/earth row costs 5-100 us (the terminator's 64-point
+            # circle), so padding 1,050 rows to 2,048 doubled the cost of every evaluation
+            size = bucket_size(idx.size, steps=SUN_EARTH_BUCKET_STEPS)
             rows = tuple(jnp.asarray(pad_rows(a[idx], size))
                          for a in (t_rel, obs.directions, obs.target, obs.extra))
-            self.parts.append((_kernels_sun_earth(problem.model, int(kind), newton_steps), rows,
+            self.parts.append((_kernels_sun_earth(kernel_model, int(kind), newton_steps), rows,
                                pad_rows(gr[idx], size), idx))
 
     def _args(self, x, part):

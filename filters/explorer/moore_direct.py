@@ -282,8 +282,14 @@ def solve_rotations(rotations, match_deg: float = 2.0, ambiguity_deg: float = 5.
         sol = solve_rotation(rotations[0], ambiguity_deg=ambiguity_deg, min_sun_earth_deg=min_sun_earth_deg)
         return MultiRotationSolution(sol.axis, [sol], 0, sol.scatter_deg, np.zeros((0, 3)), True,
                                      ["no candidate fits the transit separation"] + sol.reasons)
-    support = np.array([sum(bool(len(c)) and bool(np.any(angular_separation_deg(c, h) <= match_deg))
-                            for c in plaus) for h in hyps])
+    # support of each hypothesis: the rotations with a plausible candidate within match_deg of it
+    # (one broadcast angle computation over every hypothesis and candidate)
+    owner = np.concatenate([np.full(len(c), i) for i, c in enumerate(plaus) if len(c)])
+    near = angular_separation_deg(hyps[:, None, :], hyps[None, :, :]) <= match_deg      # (H, H)
+    hit = np.zeros((hyps.shape[0], len(plaus)), dtype=bool)
+    for j, i in enumerate(owner):
+        hit[:, i] |= near[:, j]
+    support = hit.sum(axis=1)
     best = hyps[int(np.argmax(support))]
     rivals = []
     for h, n in zip(hyps, support):

@@ -41,7 +41,7 @@ import numpy as np
 
 from spintrack.filters.estimation import batch, batch_problem, observations, parameters, residual_kernels
 from spintrack.models.errors import InputError
-from spintrack.models.attitude_explorer import ExplorerSpin
+from spintrack.models.attitude_explorer import ExplorerSpin, flat_if_possible
 
 SUN_GRID_S = 600.0
 DIRECT_WINDOW_S = 14400.0       # rotations for the direct solution: the first 4 h (2.5 orbits: the false reflection moves with the Earth; 10 deg/day precession moves the axis 1.7 deg, inside the 2 deg match)
@@ -51,7 +51,7 @@ MAX_CLASSIFICATION_PASSES = 6
 # rejection in the classification passes
 ROBUST_K = 3.0
 ROBUST_PASSES = 6
-RIVAL_ITERATIONS = 4            # Gauss-Newton steps of a rival start's base fit (_best_start)
+RIVAL_KEEP = 1.5                # _best_start: starts within this factor of the lowest cost after one step get a second
 # Convergence: steps below 1e-3 sigma. The terminator residual (a maximum over a 64-point circle refined
 # by a parabola) is only piecewise smooth at the ~1 us level, 2e-4 of a 5 ms edge sigma; batch's 1e-8
 # sigma (made for ATS-III's smooth slit residuals) is not reachable.
@@ -207,11 +207,12 @@ def earth_channel_residuals(params, data: SunEarthTape, model=ExplorerSpin) -> n
     names = parameters.model_parameters(model)
     defaults = parameters.model_defaults(model)
     shared = {k: jnp.asarray(float(params.get(k, defaults.get(k, 0.0)))) for k in names}
-    size = bucket_size(n)
+    size = bucket_size(n, steps=batch_problem.SUN_EARTH_BUCKET_STEPS)
     rows = tuple(jnp.asarray(pad_rows(a, size)) for a in (data.t_earth, data.earth_vector, np.zeros(n),
                                                             data.sun_at_edge))
+    kernel_model = flat_if_possible(model, {**defaults, **params})
     for col, kind in enumerate((observations.KIND_EARTH_HORIZON, observations.KIND_EARTH_TERMINATOR)):
-        f, _ = residual_kernels._kernels_sun_earth(model, kind, 1)
+        f, _ = residual_kernels._kernels_sun_earth(kernel_model, kind, 1)
         out[:, col] = np.asarray(f(shared, {}, {}, *rows))[:n]
     return out
 
@@ -381,6 +382,7 @@ class SunEarthSolution:
     stable: bool = True              # the final solution classifies every edge as used
     n_grazing: int = 0               # earth edges left out as grazing (drop_grazing_edges)
     n_ambiguous: int = 0             # earth edges left out as ambiguous (channel still changing)
+    iterations: int = 0              # Gauss-Newton iterations of every fit (rival starts, passes, final)
 
 
 def _robust_cost(sol, sigma) -> float:
@@ -390,31 +392,50 @@ def _robust_cost(sol, sigma) -> float:
     return float(np.mean(np.minimum(z * z, 9.0)))
 
 
-def _best_start(init, data, config, model, xtol, use_amplitudes, **solve_kw) -> dict:
+def _best_start(init, data, config, model, xtol, use_amplitudes, counter=None, **solve_kw) -> dict:
     """The direct solution's axis, or a rival of it when a base fit (axis, s0, sdot; sun and horizon
     rows, robust) from the rival explains the whole record better (seen: one seed in seven over
-    6 h, where the first rotations voted for the reflection)."""
+    6 h, where the first rotations voted for the reflection).
+
+    A two-round tournament of Gauss-Newton steps, the same number for every start so that their
+    robust costs compare: one step each; the starts within :data:`RIVAL_KEEP` times the lowest
+    cost get a second; the lowest cost after it wins. From the right axis (~1 deg off) the steps
+    converge quadratically, a false reflection crawls (34 steps seen) far above; the
+    classification passes of :func:`solve_tape` go on from the winner."""
     if not init.alternatives:
         return init.params
     base = ["xi1_deg", "xi2_deg", "s0_deg", "sdot_deg_s"]
-    best, best_cost = init.params, None
-    for n, p0 in enumerate([init.params] + list(init.alternatives)):
-        # a rival gets RIVAL_ITERATIONS Gauss-Newton steps: from the right axis (~1 deg off) the fit is
-        # converged by then (quadratic convergence); a false reflection crawls (34 steps seen) and its
-        # cost after a few steps is already far above the direct solution's
-        kw = dict(solve_kw, max_iter=min(solve_kw.get("max_iter", batch.MAX_ITERATIONS), RIVAL_ITERATIONS)) \
-            if n else solve_kw
+    kw = dict(solve_kw, max_iter=1)
+
+    def step(p0, obs):
+        sol = batch.solve(obs, p0, base, model=model, reject_k=ROBUST_K, reject_passes=ROBUST_PASSES, xtol=xtol,
+                          **kw)
+        if counter is not None:
+            counter.append(int(sol.iterations))
+        return {**p0, **{k: sol.parameters[k] for k in base}}, _robust_cost(sol, np.asarray(obs.sigma))
+
+    round1 = []
+    for p0 in [init.params] + list(init.alternatives):
         channels, _ = classify_earth_edges(p0, data, model)
         obs = build_observations(data, config, channels, use_amplitudes)
         obs = obs.select(obs.kind != observations.KIND_EARTH_TERMINATOR)
         try:
-            sol = batch.solve(obs, p0, base, model=model, reject_k=ROBUST_K, reject_passes=ROBUST_PASSES,
-                              xtol=xtol, **kw)
+            round1.append((*step(p0, obs), obs))
         except (ValueError, np.linalg.LinAlgError):
             continue
-        cost = _robust_cost(sol, np.asarray(obs.sigma))
-        if best_cost is None or cost < best_cost:
-            best, best_cost = {**p0, **{k: sol.parameters[k] for k in base}}, cost
+    if not round1:
+        return init.params
+    lowest = min(c for _, c, _ in round1)
+    best, best_cost = init.params, None
+    for p1, c1, obs in round1:
+        if c1 > RIVAL_KEEP * lowest:
+            continue
+        try:
+            p2, c2 = step(p1, obs)
+        except (ValueError, np.linalg.LinAlgError):
+            continue
+        if best_cost is None or c2 < best_cost:
+            best, best_cost = p2, c2
     return best
 
 
@@ -435,9 +456,10 @@ def solve_tape(data: SunEarthTape, config, params0=None, free=None, reject_k: fl
     pull the fit to a false minimum) and a re-classification at its
     solution. The final solve takes every row with the final channels and
     the caller's ``reject_k`` (None: no rejection)."""
+    its = []                          # Gauss-Newton iterations of every fit below
     if params0 is None:
         init = initial_approximation(data, config)
-        params0 = _best_start(init, data, config, model, xtol, use_amplitudes, **solve_kw)
+        params0 = _best_start(init, data, config, model, xtol, use_amplitudes, counter=its, **solve_kw)
     params = {**parameters.model_defaults(model), **sensor_parameters(config), **dict(params0)}
     free = list(config.solve.free) if free is None else list(free)
     # the optional attitude terms (nutation, roll: "parameters the data can confirm or reject") join
@@ -457,6 +479,7 @@ def solve_tape(data: SunEarthTape, config, params0=None, free=None, reject_k: fl
         obs = obs.select(obs.kind != observations.KIND_EARTH_TERMINATOR)
         sol = batch.solve(obs, params, base_free, model=model, reject_k=ROBUST_K, reject_passes=ROBUST_PASSES,
                           xtol=xtol, **solve_kw)
+        its.append(int(sol.iterations))
         params = dict(sol.parameters)
         new, _ = classify_earth_edges(params, data, model)
         n_changed = int(np.sum(new != channels))
@@ -473,6 +496,7 @@ def solve_tape(data: SunEarthTape, config, params0=None, free=None, reject_k: fl
         obs = obs.select(~np.isin(obs.row, data.row_earth[ambiguous]))
     obs, n_grazing = drop_grazing_edges(obs, params, free, model)
     sol = batch.solve(obs, params, free, model=model, reject_k=reject_k, xtol=xtol, **solve_kw)
+    its.append(int(sol.iterations))
     if n_grazing:
         sol.warnings.append(f"{n_grazing} grazing earth edge(s) left out (time ill-defined: the field's edge "
                             f"nearly tangent to the horizon or terminator)")
@@ -488,7 +512,7 @@ def solve_tape(data: SunEarthTape, config, params0=None, free=None, reject_k: fl
     return SunEarthSolution(solution=sol, channels=channels, classification_passes=passes, changed_per_pass=changed,
                             n_terminator=n_term, n_horizon=int(channels.size - n_term), initial=dict(params0),
                             observations=obs, stable=stable, n_grazing=n_grazing,
-                            n_ambiguous=int(ambiguous.sum()))
+                            n_ambiguous=int(ambiguous.sum()), iterations=int(sum(its)))
 
 
 GRAZING_FACTOR = 30.0

@@ -76,31 +76,14 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
-from spintrack.models.attitude_explorer import DAY_S, ExplorerSpin
+from spintrack.models.attitude_explorer import (DAY_S, NUTATION_ROLL, ExplorerSpin, FlatExplorerSpin,  # noqa: F401
+                                               flat_if_possible)
 from spintrack.models.sensors.earth_sensor import HORIZON, TERMINATOR
-
-
-class FlatExplorerSpin(ExplorerSpin):
-    """:class:`ExplorerSpin` without nutation and roll: ``M = R3(s) H(xi(t))`` (R1(0) = I and
-    R3(s - phi) R3(phi) = R3(s)). The same matrix in a smaller jax graph (compiles and runs
-    several times faster); the filter uses it when nutation and roll are fixed at zero."""
-
-    name = "explorer-spin-flat"
-
-    @classmethod
-    def matrix(cls, p: Mapping, t):
-        from spintrack.models.frames import H_matrix, R_matrix
-
-        xi1, xi2 = cls.xi_deg(p, t)
-        return R_matrix(cls.azimuth_deg(p, t)) @ H_matrix(xi1, xi2)
-
-
-NUTATION_ROLL = ("nutation_deg", "roll_deg", "roll_amplitude_deg")
 
 
 def measurement_model(fixed: Mapping):
     """:class:`FlatExplorerSpin` when nutation and roll are zero, else :class:`ExplorerSpin`."""
-    return FlatExplorerSpin if all(float(fixed.get(k, 0.0)) == 0.0 for k in NUTATION_ROLL) else ExplorerSpin
+    return flat_if_possible(ExplorerSpin, fixed)
 
 
 KIND_SUN = 0

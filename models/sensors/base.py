@@ -39,11 +39,19 @@ class TransitSensor(Protocol):
     def transit_times_near(self, params, directions, channels, t_guess, model=...): ...
 
 
-def bucket_size(n: int, minimum: int = 16) -> int:
-    """Next power of two >= n (jit compiles once per bucket, not per length)."""
+def bucket_size(n: int, minimum: int = 16, steps: int = 1) -> int:
+    """Next power of two >= n (jit compiles once per bucket, not per length); with ``steps`` > 1
+    the next of ``steps`` sizes evenly spaced in each octave (``steps=4``: 2^k x 1, 1.25, 1.5, 1.75),
+    which wastes at most 1/steps of the rows on padding for ``steps`` times as many shapes."""
     size = minimum
     while size < n:
         size *= 2
+    if steps > 1 and size > minimum:
+        half = size // 2
+        for j in range(1, steps):
+            candidate = half + (half * j) // steps
+            if candidate >= n:
+                return candidate
     return size
 
 

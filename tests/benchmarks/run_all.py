@@ -143,6 +143,7 @@ BENCHMARKS = (
     ("bench_moon_position", "bench_moon_position"),
     ("bench_orbit_filter", "bench_orbit_filter"),
     ("bench_sun_earth", "bench_sun_earth"),
+    ("bench_sun_earth_batch", "bench_sun_earth_batch"),
     ("bench_sun_earth_filter", "bench_sun_earth_filter"),
 )
 
