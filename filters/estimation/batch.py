@@ -139,7 +139,8 @@ class BatchSolution:
 
 
 # ------------------------------------------------------------------ solver core
-def _gauss_newton(ev: Evaluator, x0, weights, max_iter, xtol, rcond, roundoff=1e-9, reweight=None):
+def _gauss_newton(ev: Evaluator, x0, weights, max_iter, xtol, rcond, roundoff=1e-9, reweight=None,
+                  reweight_first=False):
     """Weighted GN with an LM safeguard. Returns (x, r, J, iterations, converged, reason, weights).
 
     ``reweight(r, weights) -> new weights or None`` (optional): the rejection of
@@ -149,7 +150,9 @@ def _gauss_newton(ev: Evaluator, x0, weights, max_iter, xtol, rcond, roundoff=1e
     there differ from those at the minimum by much less than their noise);
     when it changes the weights the cost is recomputed at the same point and
     the iterations go on (no new evaluation); convergence needs a small step
-    under weights that no longer change.
+    under weights that no longer change. ``reweight_first``: also at ``x0``,
+    before the first step, until the weights no longer change (for a start
+    that is the minimum of a nearby problem).
 
     A step is accepted when the cost decreases, or when the decrease the
     linear model predicts is below ``roundoff`` x cost: the cost of ~1,000
@@ -159,6 +162,11 @@ def _gauss_newton(ev: Evaluator, x0, weights, max_iter, xtol, rcond, roundoff=1e
     component is below ``xtol`` times that parameter's formal 1-sigma."""
     x = np.array(x0, dtype=float)
     r, J = ev.residuals_and_jacobian(x)
+    while reweight is not None and reweight_first:
+        new_w = reweight(r, weights)
+        if new_w is None:
+            break
+        weights = new_w
     cost = 0.5 * float(np.sum((weights * r) ** 2))
     lam = 0.0
     reason = "maximum iterations"
@@ -255,7 +263,7 @@ def _variance_factor(r_w: np.ndarray, dof: int, threshold_w: float | None) -> fl
 def solve(observations: Observations, params0: Mapping, free: Sequence[str], model=FixedAxis,
           sigma_us: float = 30.0, reject_k: float | None = 2.0, reject_passes: int = 1,
           max_iter: int = MAX_ITERATIONS, joint: bool = False, xtol: float = XTOL_SIGMA, rcond: float = RCOND,
-          newton_steps: int = 1) -> BatchSolution:
+          newton_steps: int = 1, reject_at_start: bool = False) -> BatchSolution:
     """Weighted batch least squares of the ``free`` parameters on identified transits.
 
     ``params0``: starting (and fixed) values of every parameter of ``model``
@@ -263,7 +271,9 @@ def solve(observations: Observations, params0: Mapping, free: Sequence[str], mod
     any subset of :func:`~spintrack.filters.estimation.parameters.model_parameters`. ``sigma_us``: a-priori timing
     sigma of one transit. ``reject_k``: reject ``|r| > reject_k * RMS`` and
     re-solve (None: no rejection). ``joint``: per-set azimuth terms with
-    shared axis/slit terms.
+    shared axis/slit terms. ``reject_at_start`` (sun/earth rows): the
+    rejection also at ``params0``, for a start that is already the
+    solution of a nearby problem (a later horizon/terminator pass).
     """
     obs = observations
     if len(obs) == 0:
@@ -311,7 +321,8 @@ def solve(observations: Observations, params0: Mapping, free: Sequence[str], mod
 
             w_all = np.where(used, 1.0 / row_sigma, 0.0)
             x, r_all, J_all, it, converged, reason, w_all = _gauss_newton(full_ev, x, w_all, max_iter, xtol, rcond,
-                                                                         reweight=reweight)
+                                                                         reweight=reweight,
+                                                                         reweight_first=reject_at_start)
             used = w_all > 0
             threshold = state["threshold"]
             J, w = J_all[used], w_all[used]

@@ -477,8 +477,10 @@ def solve_tape(data: SunEarthTape, config, params0=None, free=None, reject_k: fl
         # smooth (a maximum over the field's edge circle) and, near the limb-terminator junction, has
         # false local minima that hold the fit ~0.1 deg from the truth; horizon + sun rows have none
         obs = obs.select(obs.kind != observations.KIND_EARTH_TERMINATOR)
+        # a later pass starts at the previous pass's robust solution: its outliers are rejected there
+        # at once instead of pulling the first steps away and back
         sol = batch.solve(obs, params, base_free, model=model, reject_k=ROBUST_K, reject_passes=ROBUST_PASSES,
-                          xtol=xtol, **solve_kw)
+                          xtol=xtol, reject_at_start=passes > 1, **solve_kw)
         its.append(int(sol.iterations))
         params = dict(sol.parameters)
         new, _ = classify_earth_edges(params, data, model)
