@@ -30,7 +30,11 @@ from spintrack.filters.estimation.parameters import (CHAINS, _shift_matrix, _tay
                                                      model_defaults, model_parameters)
 from spintrack.filters.estimation.residual_kernels import _kernels, _kernels_sun_earth
 from spintrack.models.attitude import FixedAxis
+from spintrack.models.attitude_explorer import flat_if_possible
 from spintrack.models.sensors.base import bucket_size, pad_rows
+
+
+SUN_EARTH_BUCKET_STEPS = 4
 
 
 class Problem:
@@ -150,6 +154,7 @@ class Evaluator:
 
         self.p = problem
         self.n = len(obs)
+        self._shared_fixed = None
         gr = problem.group_of_row
         t_rel = obs.t - problem.t_ref[gr]
         self.parts = []
@@ -161,26 +166,34 @@ class Evaluator:
                     jnp.asarray(pad_rows(obs.slit - 1, size)), jnp.asarray(pad_rows(obs.target, size)))
             self.parts.append((_kernels(problem.model, newton_steps), rows, pad_rows(gr, size), idx))
             return
+        # the same matrix in a smaller graph when nutation and roll are fixed at zero
+        kernel_model = flat_if_possible(problem.model, problem.params0, problem.free)
         for kind in np.unique(obs.kind):
             idx = np.flatnonzero(obs.kind == kind)
-            size = bucket_size(idx.size)
+            # quarter-octave buckets: a sun/earth row costs 5-100 us (the terminator's 64-point
+            # circle), so padding 1,050 rows to 2,048 doubled the cost of every evaluation
+            size = bucket_size(idx.size, steps=SUN_EARTH_BUCKET_STEPS)
             rows = tuple(jnp.asarray(pad_rows(a[idx], size))
                          for a in (t_rel, obs.directions, obs.target, obs.extra))
-            self.parts.append((_kernels_sun_earth(problem.model, int(kind), newton_steps), rows,
+            self.parts.append((_kernels_sun_earth(kernel_model, int(kind), newton_steps), rows,
                                pad_rows(gr[idx], size), idx))
 
     def _args(self, x, part):
-        from spintrack.models.jaxconfig import jnp
-
+        # numpy leaves (0-d float64 for scalars): jit converts them on the call, which costs a few
+        # microseconds per leaf, where a jnp.asarray per leaf is a dispatch of its own (~0.1 ms);
+        # the fixed shared values do not change between calls and are converted once
         _, rows, group, _ = part
         xs, chain = self.p.split(x)
         per_row = chain[group]
-        shared = {k: jnp.asarray(float(self.p.params0[k])) for k in self.p.shared_fixed}
-        chain_rows = {k: jnp.asarray(per_row[:, i]) for k, i in self.p.chain_index.items()}
+        if self._shared_fixed is None:
+            from spintrack.models.jaxconfig import jnp
+
+            self._shared_fixed = {k: jnp.asarray(float(self.p.params0[k])) for k in self.p.shared_fixed}
+        chain_rows = {k: np.ascontiguousarray(per_row[:, i]) for k, i in self.p.chain_index.items()}
+        free = {k: np.asarray(v, dtype=np.float64) for k, v in xs.items()}
         if not self.slit:
-            return (shared, {k: jnp.asarray(v) for k, v in xs.items()}, chain_rows) + rows
-        shared.update({k: jnp.asarray(v) for k, v in xs.items()})
-        return (shared, chain_rows) + rows
+            return (self._shared_fixed, free, chain_rows) + rows
+        return ({**self._shared_fixed, **free}, chain_rows) + rows
 
     def residuals(self, x) -> np.ndarray:
         r = np.zeros(self.n)
