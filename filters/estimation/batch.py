@@ -71,6 +71,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from spintrack.filters.estimation.arrow_normal import ArrowNormal
 from spintrack.filters.estimation.batch_problem import Evaluator, Problem, subproblem
 from spintrack.filters.estimation.observations import (KIND_EARTH_HORIZON, KIND_EARTH_TERMINATOR, KIND_NAMES,
                                                        KIND_SUN_AMPLITUDE, KIND_SUN_TIME, TIME_KINDS, Observations)
@@ -139,42 +140,39 @@ class BatchSolution:
 
 
 # ------------------------------------------------------------------ solver core
-def _gauss_newton(ev: Evaluator, x0, weights, max_iter, xtol, rcond, roundoff=1e-9):
-    """Weighted GN with an LM safeguard. Returns (x, r, J, iterations, converged, reason).
+def _normal(ev: Evaluator, x, weights, rcond):
+    """Residuals and the block (arrow) normal equations at ``x``."""
+    r, Js, Jc = ev.residuals_and_blocks(x)
+    return r, ArrowNormal(r, Js, Jc, ev.p.group_of_row, weights, ev.p.n_groups, rcond)
 
-    A step is accepted when the cost decreases, or when the decrease the
+
+def _gauss_newton(ev: Evaluator, x0, weights, max_iter, xtol, rcond, roundoff=1e-9):
+    """Weighted GN with an LM safeguard. Returns (x, r, normal equations, iterations, converged, reason).
+
+    Each step solves the column-equilibrated normal equations by Schur complement
+    (:class:`~spintrack.filters.estimation.arrow_normal.ArrowNormal`: the per-set azimuth terms are
+    eliminated, the shared step solved, the per-set steps back-substituted), over the directions kept
+    by ``rcond``. A step is accepted when the cost decreases, or when the decrease the
     linear model predicts is below ``roundoff`` x cost: the cost of ~1,000
     residuals is only known to ~1e-11 relative, flat within ~1e-4 sigma of
     the minimum, so near convergence the (gradient-based) Gauss-Newton step
     is trusted instead of the cost comparison. Converged when every step
     component is below ``xtol`` times that parameter's formal 1-sigma."""
     x = np.array(x0, dtype=float)
-    r, J = ev.residuals_and_jacobian(x)
-    cost = 0.5 * float(np.sum((weights * r) ** 2))
+    r, ne = _normal(ev, x, weights, rcond)
+    cost = ne.cost
     lam = 0.0
     reason = "maximum iterations"
     converged = False
     it = 0
     for it in range(1, max_iter + 1):
-        A = weights[:, None] * J
-        b = weights * r
-        D = np.linalg.norm(A, axis=0)
-        D = np.where(D > 0, D, 1.0)
-        U, s, Vt = np.linalg.svd(A / D, full_matrices=False)
-        keep = s > rcond * s[0] if s.size else s.astype(bool)
-        Utb = U.T @ b
-        sig = np.sqrt(np.sum((Vt[keep].T / s[keep]) ** 2, axis=1)) / D  # formal 1-sigma, unit weights
+        sig = ne.sigma()  # formal 1-sigma, unit weights
         accepted = False
         for _ in range(12):
-            filt = np.where(keep, s / (s ** 2 + lam * s[0] ** 2), 0.0)
-            step_scaled = -(Vt.T @ (filt * Utb))
-            delta = step_scaled / D
-            # predicted reduction of the linearised cost
-            lin = U.T @ b + s * (Vt @ step_scaled)
-            predicted = 0.5 * float(Utb @ Utb - lin @ lin)
+            delta, predicted = ne.step(lam)
             x_new = x + delta
-            r_new, J_new = ev.residuals_and_jacobian(x_new)
-            cost_new = 0.5 * float(np.sum((weights * r_new) ** 2))
+            r_new, ne_new = _normal(ev, x_new, weights, rcond)
+            cost_new = ne_new.cost
             if np.isfinite(cost_new) and (cost_new <= cost or predicted <= roundoff * cost):
                 accepted = True
                 break
@@ -184,12 +182,12 @@ def _gauss_newton(ev: Evaluator, x0, weights, max_iter, xtol, rcond, roundoff=1e
             converged = small
             reason = "steps below tolerance" if small else "step rejected (cost does not decrease)"
             break
-        x, r, J, cost = x_new, r_new, J_new, cost_new
+        x, r, ne, cost = x_new, r_new, ne_new, cost_new
         lam = lam / 10.0 if lam > 1e-8 else 0.0
         if small:
             converged, reason = True, f"steps below {xtol:g} sigma"
             break
-    return x, r, J, it, converged, reason
+    return x, r, ne, it, converged, reason
 
 
 def _truncation_variance(k_sigma: float) -> float:
@@ -263,15 +261,15 @@ def solve(observations: Observations, params0: Mapping, free: Sequence[str], mod
             sub_problem = problem if used.all() else subproblem(problem, obs, used)
             ev = Evaluator(sub_problem, sub, newton_steps)
             w = np.full(len(sub), 1.0 / sigma_s) if not per_row else 1.0 / row_sigma[used]
-            x, r_used, J, it, converged, reason = _gauss_newton(ev, x, w, max_iter, xtol, rcond)
+            x, r_used, ne, it, converged, reason = _gauss_newton(ev, x, w, max_iter, xtol, rcond)
             full_ev = Evaluator(problem, obs, newton_steps)
-            r_all = full_ev.residuals_and_jacobian(x)[0]  # same compiled kernel as the iterations
+            r_all = full_ev.residuals_and_blocks(x)[0]  # same compiled kernel as the iterations
         else:
             # rejected rows keep their place with zero weight: the row buckets of the compiled
             # kernels do not change between rejection passes
             w_all = np.where(used, 1.0 / row_sigma, 0.0)
-            x, r_all, J_all, it, converged, reason = _gauss_newton(full_ev, x, w_all, max_iter, xtol, rcond)
-            J, w = J_all[used], w_all[used]
+            # (rejected rows have zero weight: they add nothing to the normal equations)
+            x, r_all, ne, it, converged, reason = _gauss_newton(full_ev, x, w_all, max_iter, xtol, rcond)
         total_iter += it
         if reject_k is None or passes >= reject_passes:
             break
@@ -284,25 +282,27 @@ def solve(observations: Observations, params0: Mapping, free: Sequence[str], mod
         threshold = reject_k * rms
         used = new_used
     threshold_w = None if threshold is None else (threshold if per_row else threshold / sigma_s)
-    return _finish(problem, obs, x, r_all, used, J, w, row_sigma, threshold_w, total_iter, converged, reason,
+    return _finish(problem, obs, x, r_all, used, ne, row_sigma, threshold_w, total_iter, converged, reason,
                    rcond, sigma_us)
 
 
 # ------------------------------------------------------------------ the solution at the optimum
-def _finish(problem, obs, x, r_all, used, J, w, row_sigma, threshold_w, iterations, converged, reason, rcond,
+def _finish(problem, obs, x, r_all, used, ne, row_sigma, threshold_w, iterations, converged, reason, rcond,
             sigma_us):
     """The :class:`BatchSolution` at ``x``: covariances, rank, epoch-referred sigmas, residual statistics."""
-    cov_internal, s, Vt, keep, cond = _spectrum(J, w, rcond)
-    rank = int(keep.sum())
-    T = problem.epoch_transform()
-    cov_apriori = T @ cov_internal @ T.T
+    # the normal equations' inverse over the determined subspace, carried to epoch-referred azimuth terms
+    cov_apriori = ne.covariance(problem.epoch_transform_blocks())
+    rank = ne.rank
+    s, null_dirs = ne.spectrum()
+    cond, weakest = ne.condition()
     n_used = int(used.sum())
     dof = n_used - rank
     r_w = r_all[used] / row_sigma[used]
     vf = _variance_factor(r_w, dof, threshold_w)
     cov = cov_apriori * vf
     deficient = rank < problem.n_free
-    warnings_out, null, undetermined = _rank_warnings(problem.labels, Vt, keep, deficient, cond)
+    warnings_out, null, undetermined = _rank_warnings(problem.labels, [v for _, v in null_dirs], weakest,
+                                                      deficient, cond)
     if not converged:
         warnings_out.append(f"not converged after {iterations} iterations ({reason})")
     sd = np.sqrt(np.clip(np.diag(cov), 0, None))
@@ -344,40 +344,25 @@ def _finish(problem, obs, x, r_all, used, J, w, row_sigma, threshold_w, iteratio
         residual=r_all, kind=obs.kind.copy(), rms_by_kind=rms_by_kind)
 
 
-def _spectrum(J, w, rcond):
-    """SVD of the column-equilibrated weighted Jacobian ``(w J) D^-1``: ``(covariance, singular values,
-    Vt, kept, condition number)``; the covariance is ``(J^T W J)^-1`` (``W = diag(w^2)``) over the kept
-    (determined) subspace, in the internal parameters; ``kept`` marks the singular values above ``rcond``
-    times the largest."""
-    A = w[:, None] * J
-    D = np.linalg.norm(A, axis=0)
-    zero_cols = D == 0
-    D = np.where(zero_cols, 1.0, D)
-    U, s, Vt = np.linalg.svd(A / D, full_matrices=False)
-    keep = s > rcond * s[0] if s.size else np.zeros(0, bool)
-    cond = float(s[0] / s[-1]) if s.size and s[-1] > 0 else float("inf")
-    Vk = Vt[keep].T / s[keep]
-    return (Vk @ Vk.T) / np.outer(D, D), s, Vt, keep, cond
-
-
-def _rank_warnings(labels, Vt, keep, deficient: bool, cond: float):
+def _rank_warnings(labels, null_dirs, weakest, deficient: bool, cond: float):
     """``(warnings, null-space combinations, labels in one)``: the combinations of the free parameters
-    the transits do not determine (rows of ``Vt`` not kept), else the weakest one when ill conditioned."""
+    the transits do not determine (``null_dirs``, unit directions of the equilibrated problem), else
+    the ``weakest`` one when ill conditioned."""
     warnings_out = []
     null = []
     undetermined = set()
-    for i in np.flatnonzero(~keep):
-        comp = _components(labels, Vt[i])
+    for v in null_dirs:
+        comp = _components(labels, v)
         null.append(comp)
         undetermined.update(comp)
     if deficient:
         warnings_out.append(
-            f"rank deficient: {len(labels) - int(keep.sum())} combination(s) of the free parameters are not "
+            f"rank deficient: {len(null_dirs)} combination(s) of the free parameters are not "
             f"determined by these transits (condition number {cond:.3g}); left at their starting values: "
             + "; ".join(_combination(comp) for comp in null))
     elif cond > ILL_CONDITIONED:
         warnings_out.append(f"ill conditioned (condition number {cond:.3g}); weakest combination: "
-                            + _combination(_components(labels, Vt[-1])))
+                            + _combination(_components(labels, weakest)))
     return warnings_out, null, undetermined
 
 

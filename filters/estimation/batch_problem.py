@@ -124,17 +124,28 @@ class Problem:
             col += len(c)
         return out
 
-    def epoch_transform(self) -> np.ndarray:
-        """Jacobian of the epoch-referred free parameters with respect to the internal ones."""
-        T = np.eye(self.n_free)
+    def epoch_transform_blocks(self) -> np.ndarray:
+        """Per group the Jacobian of its epoch-referred free azimuth terms with respect to the internal
+        ones, (n_groups, n_chain_free, n_chain_free); the shared terms are unchanged."""
+        nc = len(self.chain_free)
+        T = np.tile(np.eye(nc), (self.n_groups, 1, 1))
         for gi in range(self.n_groups):
             for c in self.chains:
                 fk = [k for k in c if k in self.free]
                 if not fk:
                     continue
                 M = _shift_matrix(len(c), -self.t_ref[gi])[:len(fk), :len(fk)]
-                cols = [self.column_of(gi, k) for k in fk]
-                T[np.ix_(cols, cols)] = M
+                cols = [self.chain_free.index(k) for k in fk]
+                T[gi][np.ix_(cols, cols)] = M
+        return T
+
+    def epoch_transform(self) -> np.ndarray:
+        """Jacobian of the epoch-referred free parameters with respect to the internal ones (dense,
+        ``blockdiag(I, T_0, T_1, ...)`` of :meth:`epoch_transform_blocks`)."""
+        T = np.eye(self.n_free)
+        ns, nc = len(self.shared_free), len(self.chain_free)
+        for gi, block in enumerate(self.epoch_transform_blocks()):
+            T[ns + gi * nc: ns + (gi + 1) * nc, ns + gi * nc: ns + (gi + 1) * nc] = block
         return T
 
 
@@ -189,23 +200,37 @@ class Evaluator:
             r[idx] = np.asarray(f(*self._args(x, part)))[: idx.size]
         return r
 
-    def residuals_and_jacobian(self, x):
+    def residuals_and_blocks(self, x):
+        """``(r (n,), Js (n, n_shared_free), Jc (n, n_chain_free))``: the residuals, their derivatives by
+        the shared free terms and by the free azimuth terms of each row's own group (the only ones a row
+        depends on; ``problem.group_of_row`` says which). The batch solver accumulates its normal
+        equations from these (:mod:`~spintrack.filters.estimation.arrow_normal`)."""
         n = self.n
         r = np.zeros(n)
-        J = np.zeros((n, self.p.n_free))
-        gr_all = self.p.group_of_row
-        nc = len(self.p.chain_free)
-        ns = len(self.p.shared_free)
+        Js = np.zeros((n, len(self.p.shared_free)))
+        Jc = np.zeros((n, len(self.p.chain_free)))
         for part in self.parts:
             (_, fj), _, _, idx = part
             m = idx.size
             rp, (js, jc) = fj(*self._args(x, part))
             r[idx] = np.asarray(rp)[:m]
             for i, k in enumerate(self.p.shared_free):
-                J[idx, i] = np.asarray(js[k])[:m]
-            gr = gr_all[idx]
+                Js[idx, i] = np.asarray(js[k])[:m]
             for j, k in enumerate(self.p.chain_free):
-                J[idx, ns + gr * nc + j] = np.asarray(jc[k])[:m]
+                Jc[idx, j] = np.asarray(jc[k])[:m]
+        return r, Js, Jc
+
+    def residuals_and_jacobian(self, x):
+        """``(r, J (n, n_free))``: the dense Jacobian over the whole free vector (for tests and peer
+        solvers; the batch solver never forms it)."""
+        r, Js, Jc = self.residuals_and_blocks(x)
+        ns, nc = Js.shape[1], Jc.shape[1]
+        J = np.zeros((self.n, self.p.n_free))
+        J[:, :ns] = Js
+        gr = self.p.group_of_row
+        rows = np.arange(self.n)
+        for j in range(nc):
+            J[rows, ns + gr * nc + j] = Jc[:, j]
         return r, J
 
 
