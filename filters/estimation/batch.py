@@ -10,8 +10,11 @@ and evaluated by :mod:`spintrack.filters.estimation.batch_problem`.
 
 Estimation (Chapter 3 I.B and II.B, Appendix D):
 
-* weighted Gauss-Newton, each step from the SVD of the column-equilibrated
-  weighted Jacobian, with a Levenberg-Marquardt safeguard (the damping is
+* weighted Gauss-Newton, each step from the column-equilibrated normal
+  equations, arrow-shaped (shared terms, per-set azimuth terms), accumulated
+  set by set and solved by Schur complement
+  (:mod:`~spintrack.filters.estimation.arrow_normal`: time and memory linear
+  in the number of sets), with a Levenberg-Marquardt safeguard (the damping is
   only switched on when a Gauss-Newton step fails to lower the cost);
   converged when every parameter moves by less than ``xtol`` (1e-8) times
   its own 1-sigma; at most 50 iterations (ATTUD4);
@@ -21,8 +24,9 @@ Estimation (Chapter 3 I.B and II.B, Appendix D):
   scaled by the post-fit variance factor (residual variance over sigma^2,
   corrected for the truncation of the residual distribution by the
   rejection, ``scipy.stats.truncnorm``); correlations;
-* rank deficiency: singular values of the equilibrated Jacobian below
-  ``rcond`` times the largest are declared null; the step leaves those
+* rank deficiency: singular values of the equilibrated Jacobian (each set's
+  azimuth block, then the reduced shared matrix) below ``rcond`` times the
+  largest are declared null; the step leaves those
   combinations at their starting values, their sigmas are reported as
   ``None`` and the null-space direction is named in ``rank`` and
   ``warnings`` (e.g. Gamma and sigma free with all stars in one narrow
