@@ -164,3 +164,65 @@ def test_joint_rank_deficiency_is_named_as_the_dense_svd_names_it():
     assert sol.sigma["gamma_deg"] is None and sol.sigma["sigma_deg"] is None
     assert sol.sigma["xi1_deg"] is not None
     assert all(e["sigma_s0_deg"] is not None for e in sol.set_terms)
+
+
+def test_arrow_normal_equals_dense_algebra_on_random_blocks():
+    """The block algebra alone (filters/estimation/arrow_normal.py) on a random arrow problem with
+    uneven sets and zero-weight rows: the step (undamped and damped), covariance, sigmas and the
+    condition number equal numpy's dense solution of the same normal equations."""
+    from spintrack.filters.estimation.arrow_normal import ArrowNormal
+
+    rng = np.random.default_rng(19)
+    ns, nc, K = 3, 2, 5
+    sizes = [7, 12, 5, 9, 30]
+    group = rng.permutation(np.repeat(np.arange(K), sizes))
+    n = group.size
+    Js = rng.normal(size=(n, ns)) * [1.0, 1e3, 1e-2]          # columns of very different scales
+    Jc = rng.normal(size=(n, nc)) * [1.0, 50.0]
+    r = rng.normal(size=n)
+    w = rng.uniform(0.5, 2.0, n)
+    w[rng.choice(n, 4, replace=False)] = 0.0                  # rejected rows
+    J = np.zeros((n, ns + K * nc))
+    J[:, :ns] = Js
+    for j in range(nc):
+        J[np.arange(n), ns + group * nc + j] = Jc[:, j]
+    A, b = w[:, None] * J, w * r
+    D = np.linalg.norm(A, axis=0)
+    N = (A / D).T @ (A / D)
+    g = (A / D).T @ b
+    ne = ArrowNormal(r, Js, Jc, group, w, K, rcond=1e-3)
+    s = np.linalg.svd(A / D, compute_uv=False)
+    assert abs(ne.s_max / s[0] - 1) < 1e-12 and ne.rank == J.shape[1]
+    for lam in (0.0, 1e-3, 1.0):
+        delta, predicted = ne.step(lam)
+        ref = -np.linalg.solve(N + lam * s[0] ** 2 * np.eye(N.shape[0]), g) / D
+        assert np.max(np.abs(delta - ref) / np.abs(ref).max()) < 1e-10, lam
+        d = ref * D
+        assert abs(predicted - (-(g @ d + 0.5 * d @ N @ d))) < 1e-10 * abs(predicted)
+    cov = np.linalg.inv(A.T @ A)
+    sd = np.sqrt(np.diag(cov))
+    assert np.max(np.abs(ne.covariance() - cov) / np.outer(sd, sd)) < 1e-10
+    assert np.max(np.abs(ne.sigma() / sd - 1)) < 1e-10
+    T = rng.normal(size=(K, nc, nc))
+    Tf = np.eye(J.shape[1])
+    for k in range(K):
+        Tf[ns + k * nc: ns + (k + 1) * nc, ns + k * nc: ns + (k + 1) * nc] = T[k]
+    cov_T = Tf @ cov @ Tf.T
+    sdT = np.sqrt(np.diag(cov_T))
+    assert np.max(np.abs(ne.covariance(T) - cov_T) / np.outer(sdT, sdT)) < 1e-10
+    cond, weakest = ne.condition()
+    _, s_all, Vt = np.linalg.svd(A / D, full_matrices=False)
+    assert abs(cond / (s_all[0] / s_all[-1]) - 1) < 1e-8
+    assert abs(abs(weakest @ Vt[-1]) - 1) < 1e-8
+    # a set whose rows are all rejected: its two terms are the null space, the rest is the dense
+    # least-squares solution without them
+    w2 = np.where(group == 2, 0.0, w)
+    ne2 = ArrowNormal(r, Js, Jc, group, w2, K, rcond=1e-3)
+    assert ne2.rank == J.shape[1] - nc and ne2.deficient
+    _, null = ne2.spectrum()
+    cols = [ns + 2 * nc + j for j in range(nc)]
+    assert len(null) == nc and all(np.allclose(np.delete(v, cols), 0.0) for _, v in null)
+    keep = np.setdiff1d(np.arange(J.shape[1]), cols)
+    ref = np.linalg.lstsq((w2[:, None] * J)[:, keep], -w2 * r, rcond=None)[0]
+    delta, _ = ne2.step(0.0)
+    assert np.allclose(delta[cols], 0.0) and np.max(np.abs(delta[keep] - ref) / np.abs(ref).max()) < 1e-10

@@ -55,10 +55,19 @@ def _largest_eigen(matvec, n: int):
         M = np.column_stack([matvec(np.eye(n)[:, j]) for j in range(n)])
         e, V = np.linalg.eigh(0.5 * (M + M.T))
         return float(e[-1]), V[:, -1]
-    from scipy.sparse.linalg import LinearOperator, eigsh
+    from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigsh
 
     op = LinearOperator((n, n), matvec=matvec, dtype=float)
-    e, V = eigsh(op, k=1, which="LA", v0=np.ones(n) / np.sqrt(n), tol=1e-12, maxiter=max(1000, 20 * n))
+    try:
+        e, V = eigsh(op, k=1, which="LA", v0=np.ones(n) / np.sqrt(n), tol=1e-12, maxiter=max(1000, 20 * n))
+    except ArpackNoConvergence as exc:   # a near-double top eigenvalue: the Ritz pair reached, else 20 powers
+        if len(exc.eigenvalues):
+            return float(exc.eigenvalues[0]), exc.eigenvectors[:, 0]
+        v = np.ones(n) / np.sqrt(n)
+        for _ in range(20):
+            y = matvec(v)
+            v = y / np.linalg.norm(y) if np.linalg.norm(y) > 0 else v
+        return float(v @ matvec(v)), v
     return float(e[0]), V[:, 0]
 
 

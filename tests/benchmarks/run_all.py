@@ -134,6 +134,7 @@ def bench_tape():
 BENCHMARKS = (
     ("bench_identify", "bench_identify"),
     ("bench_batch", "bench_batch"),
+    ("bench_joint_scaling", "bench_joint_scaling"),
     ("bench_sequential", "bench_sequential"),
     ("bench_engine", "bench_engine"),
     ("bench_stream_latency", "bench_stream_latency"),
