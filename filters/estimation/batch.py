@@ -10,8 +10,11 @@ and evaluated by :mod:`spintrack.filters.estimation.batch_problem`.
 
 Estimation (Chapter 3 I.B and II.B, Appendix D):
 
-* weighted Gauss-Newton, each step from the SVD of the column-equilibrated
-  weighted Jacobian, with a Levenberg-Marquardt safeguard (the damping is
+* weighted Gauss-Newton, each step from the column-equilibrated normal
+  equations, arrow-shaped (shared terms, per-set azimuth terms), accumulated
+  set by set and solved by Schur complement
+  (:mod:`~spintrack.filters.estimation.arrow_normal`: time and memory linear
+  in the number of sets), with a Levenberg-Marquardt safeguard (the damping is
   only switched on when a Gauss-Newton step fails to lower the cost);
   converged when every parameter moves by less than ``xtol`` (1e-8) times
   its own 1-sigma; at most 50 iterations (ATTUD4);
@@ -21,8 +24,9 @@ Estimation (Chapter 3 I.B and II.B, Appendix D):
   scaled by the post-fit variance factor (residual variance over sigma^2,
   corrected for the truncation of the residual distribution by the
   rejection, ``scipy.stats.truncnorm``); correlations;
-* rank deficiency: singular values of the equilibrated Jacobian below
-  ``rcond`` times the largest are declared null; the step leaves those
+* rank deficiency: singular values of the equilibrated Jacobian (each set's
+  azimuth block, then the reduced shared matrix) below ``rcond`` times the
+  largest are declared null; the step leaves those
   combinations at their starting values, their sigmas are reported as
   ``None`` and the null-space direction is named in ``rank`` and
   ``warnings`` (e.g. Gamma and sigma free with all stars in one narrow
@@ -71,6 +75,7 @@ from typing import Mapping, Sequence
 
 import numpy as np
 
+from spintrack.filters.estimation.arrow_normal import ArrowNormal
 from spintrack.filters.estimation.batch_problem import Evaluator, Problem, subproblem
 from spintrack.filters.estimation.observations import (KIND_EARTH_HORIZON, KIND_EARTH_TERMINATOR, KIND_NAMES,
                                                        KIND_SUN_AMPLITUDE, KIND_SUN_TIME, TIME_KINDS, Observations)
@@ -139,20 +144,38 @@ class BatchSolution:
 
 
 # ------------------------------------------------------------------ solver core
+def _normal(ev: Evaluator, x, weights, rcond):
+    """Residuals, the block (arrow) normal equations at ``x`` and the per-row Jacobian blocks (kept, so
+    new weights need no new evaluation: :func:`_reweighted`)."""
+    r, Js, Jc = ev.residuals_and_blocks(x)
+    return r, _reweighted(ev, r, (Js, Jc), weights, rcond), (Js, Jc)
+
+
+def _reweighted(ev: Evaluator, r, blocks, weights, rcond):
+    """The normal equations of residuals ``r`` and Jacobian ``blocks`` under ``weights``."""
+    return ArrowNormal(r, blocks[0], blocks[1], ev.p.group_of_row, weights, ev.p.n_groups, rcond)
+
+
 def _gauss_newton(ev: Evaluator, x0, weights, max_iter, xtol, rcond, roundoff=1e-9, reweight=None,
                   reweight_first=False):
-    """Weighted GN with an LM safeguard. Returns (x, r, J, iterations, converged, reason, weights).
+    """Weighted GN with an LM safeguard. Returns (x, r, normal equations, iterations, converged, reason,
+    weights).
+
+    Each step solves the column-equilibrated normal equations by Schur complement
+    (:class:`~spintrack.filters.estimation.arrow_normal.ArrowNormal`: the per-set azimuth terms are
+    eliminated, the shared step solved, the per-set steps back-substituted), over the directions kept
+    by ``rcond``.
 
     ``reweight(r, weights) -> new weights or None`` (optional): the rejection of
     :func:`solve` done inside the iterations instead of a converged solve per
     rejection pass. It is called at the current point once a step is within
     one formal sigma in every component (the linear regime: the residuals
     there differ from those at the minimum by much less than their noise);
-    when it changes the weights the cost is recomputed at the same point and
-    the iterations go on (no new evaluation); convergence needs a small step
-    under weights that no longer change. ``reweight_first``: also at ``x0``,
-    before the first step, until the weights no longer change (for a start
-    that is the minimum of a nearby problem).
+    when it changes the weights the normal equations are rebuilt at the same
+    point and the iterations go on (no new evaluation); convergence needs a
+    small step under weights that no longer change. ``reweight_first``: also at
+    ``x0``, before the first step, until the weights no longer change (for a
+    start that is the minimum of a nearby problem).
 
     A step is accepted when the cost decreases, or when the decrease the
     linear model predicts is below ``roundoff`` x cost: the cost of ~1,000
@@ -161,37 +184,26 @@ def _gauss_newton(ev: Evaluator, x0, weights, max_iter, xtol, rcond, roundoff=1e
     is trusted instead of the cost comparison. Converged when every step
     component is below ``xtol`` times that parameter's formal 1-sigma."""
     x = np.array(x0, dtype=float)
-    r, J = ev.residuals_and_jacobian(x)
+    r, ne, blocks = _normal(ev, x, weights, rcond)
     while reweight is not None and reweight_first:
         new_w = reweight(r, weights)
         if new_w is None:
             break
         weights = new_w
-    cost = 0.5 * float(np.sum((weights * r) ** 2))
+        ne = _reweighted(ev, r, blocks, weights, rcond)
+    cost = ne.cost
     lam = 0.0
     reason = "maximum iterations"
     converged = False
     it = 0
     for it in range(1, max_iter + 1):
-        A = weights[:, None] * J
-        b = weights * r
-        D = np.linalg.norm(A, axis=0)
-        D = np.where(D > 0, D, 1.0)
-        U, s, Vt = np.linalg.svd(A / D, full_matrices=False)
-        keep = s > rcond * s[0] if s.size else s.astype(bool)
-        Utb = U.T @ b
-        sig = np.sqrt(np.sum((Vt[keep].T / s[keep]) ** 2, axis=1)) / D  # formal 1-sigma, unit weights
+        sig = ne.sigma()  # formal 1-sigma, unit weights
         accepted = False
         for _ in range(12):
-            filt = np.where(keep, s / (s ** 2 + lam * s[0] ** 2), 0.0)
-            step_scaled = -(Vt.T @ (filt * Utb))
-            delta = step_scaled / D
-            # predicted reduction of the linearised cost
-            lin = U.T @ b + s * (Vt @ step_scaled)
-            predicted = 0.5 * float(Utb @ Utb - lin @ lin)
+            delta, predicted = ne.step(lam)
             x_new = x + delta
-            r_new, J_new = ev.residuals_and_jacobian(x_new)
-            cost_new = 0.5 * float(np.sum((weights * r_new) ** 2))
+            r_new, ne_new, blocks_new = _normal(ev, x_new, weights, rcond)
+            cost_new = ne_new.cost
             if np.isfinite(cost_new) and (cost_new <= cost or predicted <= roundoff * cost):
                 accepted = True
                 break
@@ -204,24 +216,26 @@ def _gauss_newton(ev: Evaluator, x0, weights, max_iter, xtol, rcond, roundoff=1e
                 new_w = reweight(r, weights)
                 if new_w is not None:
                     weights = new_w
-                    cost = 0.5 * float(np.sum((weights * r) ** 2))
+                    ne = _reweighted(ev, r, blocks, weights, rcond)
+                    cost = ne.cost
                     lam = 0.0
                     continue
             converged = small
             reason = "steps below tolerance" if small else "step rejected (cost does not decrease)"
             break
-        x, r, J, cost = x_new, r_new, J_new, cost_new
+        x, r, ne, blocks, cost = x_new, r_new, ne_new, blocks_new, cost_new
         lam = lam / 10.0 if lam > 1e-8 else 0.0
         if reweight is not None and linear:
             new_w = reweight(r, weights)
             if new_w is not None:
                 weights = new_w
-                cost = 0.5 * float(np.sum((weights * r) ** 2))
+                ne = _reweighted(ev, r, blocks, weights, rcond)
+                cost = ne.cost
                 continue
         if small:
             converged, reason = True, f"steps below {xtol:g} sigma"
             break
-    return x, r, J, it, converged, reason, weights
+    return x, r, ne, it, converged, reason, weights
 
 
 def _truncation_variance(k_sigma: float) -> float:
@@ -317,9 +331,9 @@ def solve(observations: Observations, params0: Mapping, free: Sequence[str], mod
             sub_problem = problem if used.all() else subproblem(problem, obs, used)
             ev = Evaluator(sub_problem, sub, newton_steps)
             w = np.full(len(sub), 1.0 / sigma_s) if not per_row else 1.0 / row_sigma[used]
-            x, r_used, J, it, converged, reason, _ = _gauss_newton(ev, x, w, max_iter, xtol, rcond)
+            x, r_used, ne, it, converged, reason, _ = _gauss_newton(ev, x, w, max_iter, xtol, rcond)
             full_ev = Evaluator(problem, obs, newton_steps)
-            r_all = full_ev.residuals_and_jacobian(x)[0]  # same compiled kernel as the iterations
+            r_all = full_ev.residuals_and_blocks(x)[0]  # same compiled kernel as the iterations
         else:
             # rejected rows keep their place with zero weight: the row buckets of the compiled
             # kernels do not change between rejection passes, and the rejection runs inside the
@@ -340,12 +354,12 @@ def solve(observations: Observations, params0: Mapping, free: Sequence[str], mod
                 return np.where(new, 1.0 / row_sigma, 0.0)
 
             w_all = np.where(used, 1.0 / row_sigma, 0.0)
-            x, r_all, J_all, it, converged, reason, w_all = _gauss_newton(full_ev, x, w_all, max_iter, xtol, rcond,
-                                                                         reweight=reweight,
-                                                                         reweight_first=reject_at_start)
+            # (rejected rows have zero weight: they add nothing to the normal equations)
+            x, r_all, ne, it, converged, reason, w_all = _gauss_newton(full_ev, x, w_all, max_iter, xtol, rcond,
+                                                                      reweight=reweight,
+                                                                      reweight_first=reject_at_start)
             used = w_all > 0
             threshold = state["threshold"]
-            J, w = J_all[used], w_all[used]
             total_iter += it
             break
         total_iter += it
@@ -359,25 +373,27 @@ def solve(observations: Observations, params0: Mapping, free: Sequence[str], mod
         threshold = new_threshold
         used = new_used
     threshold_w = None if threshold is None else (threshold if per_row else threshold / sigma_s)
-    return _finish(problem, obs, x, r_all, used, J, w, row_sigma, threshold_w, total_iter, converged, reason,
+    return _finish(problem, obs, x, r_all, used, ne, row_sigma, threshold_w, total_iter, converged, reason,
                    rcond, sigma_us)
 
 
 # ------------------------------------------------------------------ the solution at the optimum
-def _finish(problem, obs, x, r_all, used, J, w, row_sigma, threshold_w, iterations, converged, reason, rcond,
+def _finish(problem, obs, x, r_all, used, ne, row_sigma, threshold_w, iterations, converged, reason, rcond,
             sigma_us):
     """The :class:`BatchSolution` at ``x``: covariances, rank, epoch-referred sigmas, residual statistics."""
-    cov_internal, s, Vt, keep, cond = _spectrum(J, w, rcond)
-    rank = int(keep.sum())
-    T = problem.epoch_transform()
-    cov_apriori = T @ cov_internal @ T.T
+    # the normal equations' inverse over the determined subspace, carried to epoch-referred azimuth terms
+    cov_apriori = ne.covariance(problem.epoch_transform_blocks())
+    rank = ne.rank
+    s, null_dirs = ne.spectrum()
+    cond, weakest = ne.condition()
     n_used = int(used.sum())
     dof = n_used - rank
     r_w = r_all[used] / row_sigma[used]
     vf = _variance_factor(r_w, dof, threshold_w)
     cov = cov_apriori * vf
     deficient = rank < problem.n_free
-    warnings_out, null, undetermined = _rank_warnings(problem.labels, Vt, keep, deficient, cond)
+    warnings_out, null, undetermined = _rank_warnings(problem.labels, [v for _, v in null_dirs], weakest,
+                                                      deficient, cond)
     if not converged:
         warnings_out.append(f"not converged after {iterations} iterations ({reason})")
     sd = np.sqrt(np.clip(np.diag(cov), 0, None))
@@ -419,40 +435,25 @@ def _finish(problem, obs, x, r_all, used, J, w, row_sigma, threshold_w, iteratio
         residual=r_all, kind=obs.kind.copy(), rms_by_kind=rms_by_kind)
 
 
-def _spectrum(J, w, rcond):
-    """SVD of the column-equilibrated weighted Jacobian ``(w J) D^-1``: ``(covariance, singular values,
-    Vt, kept, condition number)``; the covariance is ``(J^T W J)^-1`` (``W = diag(w^2)``) over the kept
-    (determined) subspace, in the internal parameters; ``kept`` marks the singular values above ``rcond``
-    times the largest."""
-    A = w[:, None] * J
-    D = np.linalg.norm(A, axis=0)
-    zero_cols = D == 0
-    D = np.where(zero_cols, 1.0, D)
-    U, s, Vt = np.linalg.svd(A / D, full_matrices=False)
-    keep = s > rcond * s[0] if s.size else np.zeros(0, bool)
-    cond = float(s[0] / s[-1]) if s.size and s[-1] > 0 else float("inf")
-    Vk = Vt[keep].T / s[keep]
-    return (Vk @ Vk.T) / np.outer(D, D), s, Vt, keep, cond
-
-
-def _rank_warnings(labels, Vt, keep, deficient: bool, cond: float):
+def _rank_warnings(labels, null_dirs, weakest, deficient: bool, cond: float):
     """``(warnings, null-space combinations, labels in one)``: the combinations of the free parameters
-    the transits do not determine (rows of ``Vt`` not kept), else the weakest one when ill conditioned."""
+    the transits do not determine (``null_dirs``, unit directions of the equilibrated problem), else
+    the ``weakest`` one when ill conditioned."""
     warnings_out = []
     null = []
     undetermined = set()
-    for i in np.flatnonzero(~keep):
-        comp = _components(labels, Vt[i])
+    for v in null_dirs:
+        comp = _components(labels, v)
         null.append(comp)
         undetermined.update(comp)
     if deficient:
         warnings_out.append(
-            f"rank deficient: {len(labels) - int(keep.sum())} combination(s) of the free parameters are not "
+            f"rank deficient: {len(null_dirs)} combination(s) of the free parameters are not "
             f"determined by these transits (condition number {cond:.3g}); left at their starting values: "
             + "; ".join(_combination(comp) for comp in null))
     elif cond > ILL_CONDITIONED:
         warnings_out.append(f"ill conditioned (condition number {cond:.3g}); weakest combination: "
-                            + _combination(_components(labels, Vt[-1])))
+                            + _combination(_components(labels, weakest)))
     return warnings_out, null, undetermined
 
 
