@@ -59,7 +59,6 @@ from spintrack.filters.navigation.tape_attitudes import (AXIS_APRIORI_DEG, AXIS_
                                                        MOON_REJECT_K, MOON_REJECT_PASSES, TapeUnusable,
                                                        moon_rows_from_tape, variance_factor_interval)
 
-ORBIT_FORMAT = "spintrack-orbit/1"
 
 
 def register(subparsers) -> None:
@@ -458,6 +457,7 @@ def _orbit_report(args, sol, obs, row_of, reject_k, rejected_sets, skipped) -> d
 def cmd_navigate(args) -> int:
     import numpy as np
 
+    from spintrack.filters.io.orbit_solution import egress_residuals, orbit_document
     from spintrack.filters.navigation import differential_correction as N
     from spintrack.models.atomic import write_text
     from spintrack.filters.io.config import load_config
@@ -548,57 +548,6 @@ def cmd_navigate(args) -> int:
               f"no output written", file=sys.stderr)
         return EXIT_FAILURE
     return EXIT_OK
-
-
-def egress_residuals(sol, obs, tape_index, row_index) -> dict:
-    """The optional ``egress_residuals`` block of ``spintrack-orbit/1`` (docs/formats.md): per Moon egress
-    the fit used (the rejected ones are in ``report.moon_outliers``) the tape (index into ``tapes``) and
-    its 0-based data row, the day, the slit, the data set on its tape, the TDB seconds after the epoch and
-    the post-fit residual (measured + correction - computed, us) at the solution, with the a-priori timing
-    sigma: what ``spintrack report`` draws."""
-    import numpy as np
-
-    res = np.asarray(sol.residuals_us, dtype=float)
-    used = np.ones(len(res), dtype=bool) if sol.used is None else np.asarray(sol.used, dtype=bool)
-    keep = np.flatnonzero(used)
-    return {"sigma_us": float(obs.sigma_us), "tape": [int(tape_index[j]) for j in keep],
-            "row": [int(row_index[j]) for j in keep], "day": [str(obs.day[j]) for j in keep],
-            "slit": [int(obs.slit[j]) for j in keep], "set": [int(obs.set_key[j]) % 100000 for j in keep],
-            "tau_tdb_s": [float(obs.tau_s[j]) for j in keep], "residual_us": [float(res[j]) for j in keep]}
-
-
-def orbit_document(sol, epoch_iso, extra=None) -> dict:
-    """The ``spintrack-orbit/1`` JSON body of an :class:`spintrack.filters.navigation.differential_correction.OrbitSolution`."""
-    import numpy as np
-
-    sig = sol.sigma
-    doc = {
-        "format": ORBIT_FORMAT,
-        "epoch": epoch_iso,
-        "time_scale": "TDB",
-        "frame": "GCRS",
-        "method": "batch-differential-correction",
-        "state": {"r_km": sol.state[:3].tolist(), "v_km_s": sol.state[3:6].tolist()},
-        "sigma": {"r_km": sig[:3].tolist(), "v_km_s": sig[3:6].tolist()},
-        "parameters": list(sol.names),
-        "values": sol.values.tolist(),
-        "covariance": np.asarray(sol.covariance).tolist(),
-        "variance_factor": sol.variance_factor,
-        "corrections_us": [{"day": str(d), "slit": int(s), "value": v, "sigma": e}
-                           for (d, s), (v, e) in sol.corrections_us.items()],
-        "rms_residual_us": sol.rms_residual_us,
-        "n_used": sol.n_used,
-        "iterations": sol.iterations,
-        "converged": bool(sol.converged),
-        "reason": sol.reason,
-        "force_model": "EGM96 4x4, DE421 Sun and Moon, cannonball SRP A/m 0.01 m^2/kg with conical shadow",
-        # the same model as settings (solve_orbit's defaults): spintrack export rebuilds it to sample the OEM
-        "force": {"degree": 4, "order": 4, "sun": True, "moon": True, "area_to_mass_m2_kg": 0.01, "reflectivity": 1.3},
-    }
-    if sol.probe_direction_deg is not None:
-        doc["probe_ejection_deg"] = {"ra": sol.probe_direction_deg[0], "dec": sol.probe_direction_deg[1]}
-    doc.update(extra or {})
-    return doc
 
 
 def cmd_simulate_probe(args) -> int:

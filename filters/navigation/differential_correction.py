@@ -286,7 +286,7 @@ def solve_orbit(obs: NavObservations, x0_guess, epoch, *, force_model=None, tabl
     ``correction_apriori_us``: a-priori sigma of the time corrections / phase-law coefficients
     (None: unconstrained);
     ``reject_k``: after convergence drop transits beyond k x RMS and re-solve, up to ``reject_passes``
-    times (the attitude solver's loop, :func:`spintrack.filters.estimation.batch.reject_pass`; the
+    times (the attitude solver's loop, :func:`spintrack.filters.estimation.rejection.reject_pass`; the
     variance factor is then corrected for the truncation as there);
     ``nonlinearity_check``: measure the second-order term of the residuals over the 1-sigma
     ellipsoid (12 extra propagations; :attr:`OrbitSolution.nonlinearity`).
@@ -295,7 +295,7 @@ def solve_orbit(obs: NavObservations, x0_guess, epoch, *, force_model=None, tabl
     # few lines around one Gauss-Newton loop whose state they share; split, each piece would take it all.
     import time as _time
 
-    from spintrack.filters.estimation.batch import reject_pass, variance_factor
+    from spintrack.filters.estimation.rejection import reject_pass, variance_factor
     from spintrack.models.orbit import measurements as M
     from spintrack.models.orbit.forces import build_force_model
     from spintrack.models.orbit.integrate import GEO_STEP_S
@@ -357,7 +357,7 @@ def solve_orbit(obs: NavObservations, x0_guess, epoch, *, force_model=None, tabl
             total_iter += it
         if reject_k is None or n_pass >= reject_passes or not converged:
             break
-        # the attitude solver's k-sigma loop (spintrack.filters.estimation.batch.reject_pass): drop the
+        # the attitude solver's k-sigma loop (spintrack.filters.estimation.rejection.reject_pass): drop the
         # transits beyond reject_k x RMS of the kept ones, re-solve, until none goes or the passes run out
         r, _, _ = problem.evaluate(p)
         new_used, thr = reject_pass(r / (obs.sigma_us * 1e-6), used, reject_k)
