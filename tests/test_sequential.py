@@ -101,10 +101,18 @@ def test_truth_recovery_and_association(pass2):
         nees = float(e @ np.linalg.solve(res.covariance, e))
         assert nees < chi2.ppf(0.999, len(FREE)), f"{kind}: final NEES {nees:.1f} (dof {len(FREE)})"
         right = np.mean([sim.source[u.row] == u.source and sim.slit[u.row] == u.slit for u in res.updates])
-        stars = sum(1 for s in sim.source if s and s.startswith("HIP "))
+        # the clean star pulses: a blend (two sources in one pulse) is left out by design (tests/test_blends.py),
+        # and so is a clean pulse whose two predicted transits are within the blend window only by the window's
+        # 3-sigma margin on their separation (filters/scanner/blends.py): at most a few per cent of them
+        clean = np.array([bool(s and s.startswith("HIP ") and not b) for s, b in zip(sim.source, sim.blend)])
+        flagged = np.zeros(clean.size, dtype=bool)
+        flagged[list(res.blend_rows)] = True
+        assert (clean & flagged).sum() < 0.05 * clean.sum(), f"{kind}: {(clean & flagged).sum()} clean pulses taken as blends"
+        assert flagged[[bool(b) for b in sim.blend]].all(), f"{kind}: a truth blend was not flagged"
+        stars = int((clean & ~flagged).sum())
         # noise at 28.5/s in a +-3.3 sigma gate (200 us) of the ~40 transits/s: a few per cent
         assert right > 0.95, f"{kind}: {right:.3f} of updates match the truth labels"
-        assert len(res.updates) > 0.9 * stars, f"{kind}: {len(res.updates)} updates for {stars} star pulses"
+        assert len(res.updates) > 0.9 * stars, f"{kind}: {len(res.updates)} updates for {stars} clean star pulses outside blend windows"
         nis = np.array([u.nis for u in res.updates])
         lo, hi = mean_bounds95(nis.size)
         # the contaminating noise pulses (about 3 %) add ~0.1 to the mean NIS: test against a widened bound
@@ -195,7 +203,8 @@ def test_stdin_stream_slow_writer_with_garbage(pass2, tmp_path):
     lines = [json.loads(l) for l in r.stdout.splitlines()]
     streamed = [x for x in lines if not x["provisional"]]
     sol = json.loads(out.read_text())
-    assert len(streamed) == sol["n_used"] > 0.9 * sum(1 for s in doc["rows"] if s["source"] and s["source"].startswith("HIP"))
+    clean = sum(1 for s in doc["rows"] if s["source"] and s["source"].startswith("HIP") and not s.get("blend"))
+    assert len(streamed) == sol["n_used"] > 0.9 * clean, (len(streamed), clean)
     # provisional lines (a set shown while it arrives, tests/test_scan_engine.py) are final ones too
     final = {x["row"]: (x["source"], x["slit"]) for x in streamed}
     shown = [x for x in lines if x["provisional"]]
