@@ -40,10 +40,8 @@ def read_labels(path, n_rows: int):
     return sources, np.asarray(slits, dtype=np.int64)
 
 
-def read_truth_labels(path, n_rows: int):
-    """``(sources, slits)`` from a ``spintrack-truth/1`` document's ``rows``."""
-    import numpy as np
-
+def _truth_rows(path, n_rows: int) -> list:
+    """The ``rows`` of a ``spintrack-truth/1`` document, one per tape row (else ``file: reason``)."""
     from spintrack.models.errors import InputError, read_json
 
     doc = read_json(path)
@@ -52,6 +50,14 @@ def read_truth_labels(path, n_rows: int):
     rows = doc["rows"]
     if len(rows) != n_rows:
         raise InputError(path, None, f"truth has {len(rows)} rows, the tape {n_rows}")
+    return rows
+
+
+def read_truth_labels(path, n_rows: int):
+    """``(sources, slits)`` from a ``spintrack-truth/1`` document's ``rows``."""
+    import numpy as np
+
+    rows = _truth_rows(path, n_rows)
     return [r.get("source") for r in rows], np.asarray([r.get("slit") or 0 for r in rows], dtype=np.int64)
 
 
@@ -60,12 +66,4 @@ def read_truth_blends(path, n_rows: int):
     ``blend``, the merged sources); a document written before the key existed has none."""
     import numpy as np
 
-    from spintrack.models.errors import InputError, read_json
-
-    doc = read_json(path)
-    if not isinstance(doc, dict) or doc.get("format") != "spintrack-truth/1" or not isinstance(doc.get("rows"), list):
-        raise InputError(path, None, "not a spintrack-truth/1 document with rows")
-    rows = doc["rows"]
-    if len(rows) != n_rows:
-        raise InputError(path, None, f"truth has {len(rows)} rows, the tape {n_rows}")
-    return np.asarray([bool(r.get("blend")) for r in rows], dtype=bool)
+    return np.asarray([bool(r.get("blend")) for r in _truth_rows(path, n_rows)], dtype=bool)
