@@ -139,6 +139,7 @@ BENCHMARKS = (
     ("bench_engine", "bench_engine"),
     ("bench_stream_latency", "bench_stream_latency"),
     ("bench_consistency", "bench_consistency"),
+    ("bench_hard_cases", "bench_hard_cases"),
     ("bench_navigation", "bench_navigation"),
     ("bench_probe", "bench_probe"),
     ("bench_moon_position", "bench_moon_position"),
