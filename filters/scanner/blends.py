@@ -25,13 +25,11 @@ def predicted_widths(sensor, params: dict, directions: np.ndarray) -> np.ndarray
     over the crossing rate ``|d(n_j . S)/dt| = sdot |B cos(phi) - A sin(phi)|`` of the closed form of
     :meth:`SlitScanner.crossing_azimuths_deg <spintrack.models.sensors.slit_scanner.SlitScanner.crossing_azimuths_deg>`
     (``n_j . S = A cos(phi) + B sin(phi) + C``, ``phi = a - s``)."""
+    from spintrack.models.frames import H_matrix
     from spintrack.models.sensors.slit_scanner import slit_phase_deg
 
     directions = np.atleast_2d(np.asarray(directions, dtype=float))
-    d = np.pi / 180.0
-    x1, x2 = float(params["xi1_deg"]) * d, float(params["xi2_deg"]) * d
-    c1, s1, c2, s2 = np.cos(x1), np.sin(x1), np.cos(x2), np.sin(x2)
-    H = np.array([[c2, s1 * s2, -c1 * s2], [0.0, c1, s1], [s2, -s1 * c2, c1 * c2]])
+    H = np.asarray(H_matrix(float(params["xi1_deg"]), float(params["xi2_deg"])))
     u = directions @ H.T
     z_deg = np.degrees(np.arccos(np.clip(u[:, 2], -1.0, 1.0)))
     sigma = float(params["sigma_deg"])

@@ -234,7 +234,7 @@ class ScanTracker:
                                                 self.width[idx])
         f.n_refresh += commit
         free_cols = tuple(PARAM_ORDER.index(k) for k in L.free)
-        if getattr(f.settings, "blend_test", True):       # blended pulses: neither updates nor clutter (blends.py)
+        if f.settings.blend_test:       # blended pulses: neither updates nor clutter (blends.py)
             idx, tp_all, cand = without_blends(self, f, p, lin.chain, t_ref, idx, tp_all, cand, free_cols, commit)
             if idx.size == 0:
                 return None
