@@ -267,7 +267,9 @@ def _summary(sets, set_reports, source, slit, conflicts) -> Identification:
 
 
 def _axis_sep_deg(a, b):
-    return float(np.degrees(np.arccos(np.clip(np.dot(a, b) / np.linalg.norm(a) / np.linalg.norm(b), -1, 1))))
+    from spintrack.models.frames import angular_separation_deg      # atan2 form: any length, exact near 0
+
+    return float(angular_separation_deg(a, b))
 
 
 def _decade(epoch: str) -> int:

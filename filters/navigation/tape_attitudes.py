@@ -27,10 +27,10 @@ class TapeUnusable(Exception):
 
 
 def _axis_sep_deg(a, b) -> float:
-    import numpy as np
+    """The angle between two axes (any length): :func:`spintrack.models.frames.angular_separation_deg`."""
+    from spintrack.models.frames import angular_separation_deg
 
-    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-    return float(np.degrees(np.arccos(np.clip(a @ b / np.linalg.norm(a) / np.linalg.norm(b), -1.0, 1.0))))
+    return float(angular_separation_deg(a, b))
 
 
 def set_variance_test(sol, alpha: float):
