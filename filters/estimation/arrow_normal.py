@@ -86,11 +86,19 @@ class ArrowNormal:
         self.n_free = ns + K * nc
         self.rcond = float(rcond)
         b = w * r
-        As = w[:, None] * Js
-        Ac = w[:, None] * Jc
         self.cost = 0.5 * float(b @ b)
+        # the blocks are accumulated and factored when first needed (_factor): a trial step the
+        # solver rejects needs only its cost
+        self._inputs = (b, w[:, None] * Js, w[:, None] * Jc, np.asarray(group, dtype=np.int64))
+
+    def _factor(self) -> None:
+        """Accumulate the blocks, equilibrate, and find the kept directions (once)."""
+        if self._inputs is None:
+            return
+        b, As, Ac, group = self._inputs
+        self._inputs = None
+        ns, nc, K = self.ns, self.nc, self.K
         # ---- accumulate group by group (rows sorted by group, contiguous slices)
-        group = np.asarray(group, dtype=np.int64)
         order = np.argsort(group, kind="stable")
         bounds = np.searchsorted(group[order], np.arange(K + 1))
         Ngg = As.T @ As
@@ -118,14 +126,14 @@ class ArrowNormal:
         self.gc = gc / self.Dc
         # ---- largest singular value of the whole equilibrated Jacobian
         lam_max, _ = _largest_eigen(self._matvec, self.n_free)
-        self.s_max = float(np.sqrt(max(lam_max, 0.0)))
-        thr2 = (self.rcond * self.s_max) ** 2
+        self._s_max = float(np.sqrt(max(lam_max, 0.0)))
+        thr2 = (self.rcond * self._s_max) ** 2
         # ---- per-group blocks: eigen-decomposition and kept directions
         if nc:
             self.ec, self.Vc = np.linalg.eigh(self.Ncc)
         else:
             self.ec, self.Vc = np.zeros((K, 0)), np.zeros((K, 0, 0))
-        self.keep_c = self.ec > thr2 if self.s_max > 0 else np.zeros_like(self.ec, dtype=bool)
+        self.keep_c = self.ec > thr2 if self._s_max > 0 else np.zeros_like(self.ec, dtype=bool)
         P0 = self._group_pinv(0.0)
         self.G = np.einsum("kij,kja->kia", P0, self.Ncg)          # N_kk^+ N_kg
         self.P0 = P0
@@ -133,9 +141,24 @@ class ArrowNormal:
         S0 = self.Ngg - np.einsum("kia,kib->ab", self.Ncg, self.G) if ns else np.zeros((0, 0))
         S0 = 0.5 * (S0 + S0.T)
         self.eg, self.Vg = np.linalg.eigh(S0) if ns else (np.zeros(0), np.zeros((0, 0)))
-        self.keep_g = self.eg > thr2 if self.s_max > 0 else np.zeros(ns, dtype=bool)
-        self.rank = int(self.keep_g.sum() + self.keep_c.sum())
-        self.deficient = self.rank < self.n_free
+        self.keep_g = self.eg > thr2 if self._s_max > 0 else np.zeros(ns, dtype=bool)
+        self._rank = int(self.keep_g.sum() + self.keep_c.sum())
+
+    @property
+    def s_max(self) -> float:
+        """The largest singular value of the equilibrated weighted Jacobian."""
+        self._factor()
+        return self._s_max
+
+    @property
+    def rank(self) -> int:
+        """The number of kept directions (``rcond`` x :attr:`s_max`)."""
+        self._factor()
+        return self._rank
+
+    @property
+    def deficient(self) -> bool:
+        return self.rank < self.n_free
 
     # ---------------------------------------------------------------- operators
     def _matvec(self, v):
@@ -175,12 +198,14 @@ class ArrowNormal:
     def step(self, lam: float = 0.0):
         """``(delta, predicted)``: the (damped) Gauss-Newton step in the parameters' own units and the
         decrease of the linearised cost it predicts."""
+        self._factor()
         g = np.concatenate([self.gg, self.gc.ravel()])
         d_scaled = -self._solve(g, lam * self.s_max ** 2)
         predicted = -float(g @ d_scaled + 0.5 * d_scaled @ self._matvec(d_scaled))
         return self.unscale(d_scaled), predicted
 
     def unscale(self, v_scaled):
+        self._factor()
         return v_scaled / np.concatenate([self.Dg, self.Dc.ravel()])
 
     def _shared_cov(self):
@@ -190,6 +215,7 @@ class ArrowNormal:
 
     def sigma(self):
         """Formal 1-sigma of every free parameter (unit weights: ``sqrt(diag((J^T W J)^+))``)."""
+        self._factor()
         Cgg = self._shared_cov()
         dg = np.diag(Cgg)
         dc = np.einsum("kii->ki", self.P0) + np.einsum("kia,ab,kib->ki", self.G, Cgg, self.G)
@@ -198,6 +224,7 @@ class ArrowNormal:
     def covariance(self, group_transform=None):
         """``(J^T W J)^+`` over every free parameter, optionally through the block-diagonal transform
         ``blockdiag(I, T_0, T_1, ...)`` (``group_transform`` (K, nc, nc)): ``T C T^T``."""
+        self._factor()
         ns, nc, K = self.ns, self.nc, self.K
         Cgg = self._shared_cov()
         Hc = -self.G / self.Dc[:, :, None]                         # d(chain)/d(shared, scaled), unscaled rows
@@ -216,6 +243,7 @@ class ArrowNormal:
         """The singular values of the reduced shared matrix and of every per-group block (square roots
         of their eigenvalues; the rank decisions), largest first, and the unit null directions of the
         whole equilibrated matrix, largest singular value first: ``(values, [(value, vector)])``."""
+        self._factor()
         ns, nc, K = self.ns, self.nc, self.K
         sv_g = np.sqrt(np.clip(self.eg, 0, None))
         sv_c = np.sqrt(np.clip(self.ec, 0, None))
@@ -236,6 +264,7 @@ class ArrowNormal:
         """``(condition number, weakest unit direction)`` of the whole equilibrated Jacobian: ``s_max /
         s_min`` with ``s_min`` from Lanczos on the inverse (a Schur solve) when of full rank, else over the
         reduced and per-group singular values (infinite when one is zero)."""
+        self._factor()
         if self.n_free == 0:
             return float("inf"), np.zeros(0)
         if self.deficient:
