@@ -111,6 +111,9 @@ def register(subparsers) -> None:
                         "without --truth)")
     p.add_argument("--days", type=int, help="only the first N days of the arc (default: all eight)")
     p.add_argument("--noise-rate", type=float, default=20.0, help="noise pulses per second with --stars (default 20)")
+    p.add_argument("--spin-up", type=float, default=0.0, metavar="DEG_S_PER_H",
+                   help="the eclipse spin-up: each night's spin rate grows by this many deg/s per hour from its "
+                        "first data set (Table 3-VI: ~0.46 on Day 270; default 0, constant)")
     p.add_argument("--scenario", choices=("moon", "probe"), default="moon",
                    help="moon: the 1968 Moon arc (default); probe: the Table 4-IV/4-V ejected probe "
                         "(docs/probe-navigation.md)")
@@ -254,7 +257,10 @@ def cmd_simulate_nav(args) -> int:
         if not 1 <= args.days <= len(ARC_1968):
             raise UsageError(f"--days must be 1..{len(ARC_1968)}")
         windows = ARC_1968[:args.days]
-    scenario = NavScenario(windows=windows, set_interval_s=args.interval, sigma_us=args.sigma_us, biases_us=biases)
+    if not (np.isfinite(args.spin_up) and abs(args.spin_up) <= 10.0):
+        raise UsageError(f"--spin-up {args.spin_up:g}: must be within +-10 deg/s per hour")
+    scenario = NavScenario(windows=windows, set_interval_s=args.interval, sigma_us=args.sigma_us, biases_us=biases,
+                           spin_up_deg_s_per_h=args.spin_up)
     sim = simulate_moon_navigation(scenario, args.seed)
     stars = star_pulses(sim, scenario, np.random.default_rng([args.seed, 1]), noise_rate_hz=args.noise_rate) \
         if args.stars else {}

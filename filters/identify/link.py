@@ -20,7 +20,7 @@ from spintrack.filters.identify.attitude_fit import (Match, evaluate_attitude, f
                                                      multi_slit_only, predict_phases)
 from spintrack.filters.identify.folding import circ_diff, detect_peaks
 from spintrack.filters.identify.geometry import Geometry, band_mask
-from spintrack.filters.identify.period import refine_period
+from spintrack.filters.identify.period import estimate_period, refine_period
 from spintrack.filters.identify.pool import Pool
 from spintrack.filters.identify.triplets import find_triplets
 
@@ -29,6 +29,9 @@ EID_DEG = 0.20             # SCAT's separation tolerance (we widen it for slit-p
 SEPARATION_TOL_DEG = 0.35  # tolerance on triplet-pair separations (nominal sigma may be 0.25 deg off)
 VERIFY_TOL_DEG = 0.45      # azimuth tolerance of the first GENTIME check, before the fit
 BRIGHT_TIER_MAG = 3.0      # first LINK pool: instrument magnitude <= this
+# a set's own PERIOD is searched within this fraction of the tape's (the eclipse spin-up of Table 3-VI changes
+# the rate by ~7e-4 within a night; 2e-3 leaves room and still holds only the first multiple of the period)
+OWN_PERIOD_WINDOW = 2e-3
 
 
 @dataclass
@@ -64,11 +67,13 @@ class SetData:
 
 
 def analyse_set(sd: SetData, period0: float, geometry: Geometry):
-    """PERIOD refinement, MODULO, SIMAT and IDONT for one data set."""
+    """PERIOD refinement, MODULO, SIMAT and IDONT for one data set (``period0``: the tape's PERIOD,
+    replaced by :func:`set_period` when the set spins at another rate)."""
     t = sd.t[sd.star_mask]
     w = sd.width[sd.star_mask]
     span = float(t.max() - t.min()) if t.size else 0.0
     sd.n_scans = max(1, int(round(span / period0)))
+    period0 = set_period(t, period0, sd.n_scans, geometry.transit_sigma_s)
     period = period0
     sigma = geometry.transit_sigma_s
     for _ in range(2):
@@ -87,6 +92,20 @@ def analyse_set(sd: SetData, period0: float, geometry: Geometry):
     sd.peaks, sd.threshold = peaks, thr
     sd.triplets = find_triplets(peaks, period, geometry)
     return sd
+
+
+def set_period(t, period0, n_scans, sigma_s):
+    """The period a data set is folded at: the tape's ``period0`` (Chapter 3 I.B step 1, over all sets),
+    unless the set's own PERIOD histogram (its pulse times ``t`` alone, within ``OWN_PERIOD_WINDOW`` of
+    ``period0``) puts the period so far from it that folding at ``period0`` would smear a star's pulses
+    over more than the fold's window, three timing sigmas, across half the set (``|P - period0| n_scans / 2
+    > 3 sigma_s``; the set's own estimate, from one set's differences, is a few us less precise than the
+    tape's, so a smaller difference keeps the tape's): a night's later sets, spun up during the eclipse
+    (Table 3-VI), are folded at their own rate (issue 15)."""
+    own, count = estimate_period([t], period0 * (1.0 - OWN_PERIOD_WINDOW), period0 * (1.0 + OWN_PERIOD_WINDOW))
+    if own is None or count < 5 or abs(own - period0) * n_scans / 2.0 <= 3.0 * sigma_s:
+        return period0
+    return own
 
 
 def _same_attitude(Q1, Q2, tol_deg=0.5):

@@ -102,6 +102,10 @@ class NavScenario:
     slit: dict = field(default_factory=lambda: dict(SLIT_DAY270))
     initial_state: tuple | None = None                  # GCRS (6,) at the orbit epoch; None: geostationary point
     phase_law_us: dict | None = None                    # {slit: (a_us, b_us)}: Ch. 2 E law; None: none
+    # the eclipse spin-up within a night (deg/s per hour from the window's start, where the rate is Table
+    # 4-III's first): Table 3-VI, Day 270, 636.863 deg/s at 02:46 to 637.129 at 03:21, ~0.46 deg/s/h.  Each
+    # data set keeps one rate (over its 14 s the change is 0.002 deg/s, ~5 us of azimuth); 0: constant
+    spin_up_deg_s_per_h: float = 0.0
 
 
 @dataclass
@@ -199,6 +203,7 @@ def simulate_moon_navigation(scenario: NavScenario, seed: int, step_s=None) -> N
             t1 = t0 + length
             set_key += 1
             params = day_attitude(date, rng.uniform(0.0, 360.0), scenario.slit)
+            params["sdot_deg_s"] += scenario.spin_up_deg_s_per_h * (t0 - h0 * 3600.0) / 3600.0
             att_true[set_key] = params
             att_given[set_key] = perturbed_attitude(params, scenario.attitude_sigma, rng)
             mid = 0.5 * (t0 + t1)
