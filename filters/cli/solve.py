@@ -118,8 +118,8 @@ def cmd_solve(args) -> int:
     sigma_us = config.sensor.transit_sigma_us
 
     def solve_free(names_free):
-        return batch.solve(obs, starting_values(obs, config, model, ident, rotation, list(names_free)),
-                           list(names_free), model=model, sigma_us=sigma_us, reject_k=reject_k, joint=args.joint)
+        start_free = starting_values(obs, config, model, ident, rotation, list(names_free), azimuth_history=True)
+        return batch.solve(obs, start_free, list(names_free), model=model, sigma_us=sigma_us, reject_k=reject_k, joint=args.joint)
 
     if args.free or model.name != "fixed-axis":
         sol = solve_free(free)
@@ -130,7 +130,7 @@ def cmd_solve(args) -> int:
         free = list(chosen)
         if note:
             sol.warnings.append(note)
-    start = starting_values(obs, config, model, ident, rotation, free)
+    start = starting_values(obs, config, model, ident, rotation, free, azimuth_history=True)
     extra = {"labels_from": "labels" if args.labels else "truth" if args.truth else "identification",
              "skipped": dict(obs.skipped)}
     summaries = [batch.format_summary(sol, "joint solution" if args.joint else "batch solution")]
