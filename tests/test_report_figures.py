@@ -219,3 +219,38 @@ def test_residual_means_marks_the_groups_report_md_names(reports):
     sirius = ticks.index("Sirius (HIP 32349)")
     for j in (1, 2, 3):
         assert any(abs(x - (sirius + (j - 2) * width)) < 1e-9 for x in xs), (j, xs)
+
+
+def test_batch_sky_track_solves_the_sets_when_the_file_has_none_and_marks_the_truth(reports):
+    """A solution without per-set solutions (``solve`` without ``--per-set``, as the demo writes it):
+    the report solves each data set alone, and gets the axes ``solve --per-set`` gets (the fixture's
+    per-set document, computed by the test's own call); every set's axis lies within 4 sigma of the
+    simulation truth; the figure draws each set's ellipse inside the axes and the truth marker."""
+    from matplotlib.patches import Ellipse
+
+    d, scenario, sim, tape, cfg = reports["pass2"]
+    with_sets = reports["batch"][0].solution
+    doc = _solve(tape, sim, cfg, per_set=False)
+    assert "sets" not in doc
+    inp = ri.gather(doc, tape, cfg, "tape.csv", truth_path=str(d / "truth.json"))
+    assert inp.per_set is not None and [e["set"] for e in inp.per_set] == [e["set"] for e in with_sets["sets"]]
+    truth = sim.truth["parameters"]
+    for mine, ref in zip(inp.per_set, with_sets["sets"]):
+        for k in ("xi1_deg", "xi2_deg"):
+            assert abs(mine["parameters"][k] - ref["parameters"][k]) < 1e-8, (mine["set"], k)
+            assert abs(mine["parameters"][k] - truth[k]) < 4 * mine["sigma"][k], (mine["set"], k)
+    fig = _built(rf.figure_sky_track, inp)
+    try:
+        renderer = fig.canvas.get_renderer()
+        ax = fig.axes[0]
+        box = ax.get_window_extent(renderer)
+        ellipses = [p for p in ax.patches if isinstance(p, Ellipse)]
+        assert len(ellipses) == len(inp.per_set) + 1
+        for e in ellipses:
+            eb = e.get_window_extent(renderer)
+            assert box.x0 - 0.5 <= eb.x0 and eb.x1 <= box.x1 + 0.5 and box.y0 - 0.5 <= eb.y0 and eb.y1 <= box.y1 + 0.5
+        assert "truth" in _line_colours(fig)
+        assert "solved alone by the report" in ax.get_xlabel()
+        assert {"set 1", "set 2"} <= {t.get_text() for t in ax.texts}
+    finally:
+        _close(fig)

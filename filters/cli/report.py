@@ -3,13 +3,13 @@
 ::
 
     spintrack report SOLUTION.json --tape TAPE --plots DIR [--config CFG]
-                     [--labels IDS.csv | --truth TRUTH.json] [--no-filter-rerun]
+                     [--labels IDS.csv] [--truth TRUTH.json] [--no-filter-rerun]
 
 Draws the PNG figures of :mod:`spintrack.filters.report.figures` into ``DIR`` with
 ``DIR/report.md`` linking them. The configuration defaults to the one the
 tape names in its ``config`` metadata (simulated tapes do). Labels come from
-``--labels``, ``--truth`` (which also adds the truth axis and NEES), else
-identification. A sun-earth (Explorer XI, ``explorer-spin``) solution gets the figures of
+``--labels``, else ``--truth``, else identification; ``--truth`` also adds the truth axis and
+NEES (with ``--labels`` too: the labels from the file, the truth for the markers). A sun-earth (Explorer XI, ``explorer-spin``) solution gets the figures of
 :mod:`spintrack.filters.report.sun_earth` instead (spike and earth-edge residuals, the axis on the
 sky). An orbit (``spintrack-orbit/1``, ``spintrack navigate``) needs no tape::
 
@@ -41,7 +41,7 @@ def register(subparsers) -> None:
     p.add_argument("--plots", required=True, help="output directory for the PNG figures and report.md")
     p.add_argument("--config", help="configuration (TOML, or a bundled name); default: the one named in the tape's metadata")
     p.add_argument("--labels", help="per-row labels CSV (columns source,slit); default: identification")
-    p.add_argument("--truth", help="simulation truth (spintrack-truth/1): labels, truth axis and NEES; for an "
+    p.add_argument("--truth", help="simulation truth (spintrack-truth/1): labels (unless --labels), truth axis and NEES; for an "
                                    "orbit, a simulate-nav truth (its orbit block): the position error along the arc")
     p.add_argument("--no-filter-rerun", action="store_true",
                    help="filter solutions: skip re-running the filter for the per-update NIS series")
@@ -58,8 +58,6 @@ def cmd_report(args) -> int:
     from spintrack.filters.io.solution import read_solution
     from spintrack.filters.io.tape_reader import read_tape
 
-    if args.labels and args.truth:
-        raise UsageError("give --labels or --truth, not both")
     from spintrack.models.errors import read_json
 
     if args.solution != "-" and _format_of(read_json, args.solution) == "spintrack-orbit/1":

@@ -333,11 +333,8 @@ def axis_points(doc):
     """Per-set (or the single) spin axes: list of {label, xi1, xi2, cov(2x2 deg^2) or None}."""
     pts = []
     for entry in doc.get("sets") or []:
-        p, sg = entry["parameters"], entry.get("sigma") or {}
-        cov = None
-        if sg.get("xi1_deg") and sg.get("xi2_deg"):
-            cov = np.diag([sg["xi1_deg"] ** 2, sg["xi2_deg"] ** 2])
-        pts.append({"label": f"set {entry['set']}", "xi1": p["xi1_deg"], "xi2": p["xi2_deg"], "cov": cov})
+        p = entry["parameters"]
+        pts.append({"label": f"set {entry['set']}", "xi1": p["xi1_deg"], "xi2": p["xi2_deg"], "cov": _xi_cov(entry)})
     return pts
 
 
@@ -409,7 +406,7 @@ def figure_sky_track(inp: ReportInputs):
     _plt()
     plt = _plt()
     doc = inp.solution
-    pts = axis_points(doc)
+    pts = axis_points(doc) or axis_points({"sets": inp.per_set or []})   # computed by the report when absent
     p = doc["parameters"]
     whole = {"label": "all sets" if pts else "solution", "xi1": p["xi1_deg"], "xi2": p["xi2_deg"], "cov": _xi_cov(doc)}
     vecs = np.array([_axis_xyz(q["xi1"], q["xi2"]) for q in pts] or [_axis_xyz(whole["xi1"], whole["xi2"])])
@@ -458,6 +455,8 @@ def figure_sky_track(inp: ReportInputs):
     note = f"mean axis RA {ra:.4f}{st.DEGREE}, Dec {dec:.4f}{st.DEGREE}; ellipses 1{st.SIGMA}"
     if outside:
         note += f"; {outside} early filter updates outside the view"
+    if pts and not doc.get("sets"):
+        note += "\n(per-set axes: each data set solved alone by the report, the solution's free set)"
     if not pts and not has_track:
         note += "\n(no per-set solutions: run solve --per-set)"
     ax.set_xlabel("east of mean axis (arcsec)\n" + note)

@@ -41,6 +41,7 @@ class ReportInputs:
     labels_from: str
     truth: dict | None = None
     filter_series: dict | None = None
+    per_set: list | None = None     # per-set solutions the report computed (the solution file had none)
     notes: list = field(default_factory=list)
     metadata: dict = field(default_factory=dict)   # the tape's header (spacecraft, scenario: the figures' titles)
 
@@ -209,6 +210,26 @@ def rerun_filter(doc, tape, config, truth=None, inflate=100.0):
     return out
 
 
+def per_set_solutions(doc, obs, config) -> list | None:
+    """Each data set solved alone (as ``solve --per-set``: the solution's free set, started at its
+    parameters, rejection at 2 RMS) when the solution file holds no per-set solutions, so the sky
+    track shows the axis set by set (issue 18); ``[{set, document}]``, None for a single set."""
+    from spintrack.filters.estimation import batch
+    from spintrack.filters.io.solution import solution_document
+
+    sets = [int(s) for s in obs.sets()]
+    free = list(doc.get("free") or [])
+    if len(sets) < 2 or not free:
+        return None
+    sigma_us = float(doc.get("transit_sigma_us") or config.sensor.transit_sigma_us)
+    start = {k: float(v) for k, v in doc["parameters"].items()}
+    out = []
+    for sid, s in batch.solve_per_set(obs, start, free, sigma_us=sigma_us, reject_k=2.0).items():
+        if s.converged and len(obs.t[obs.set_id == sid]) > len(free):
+            out.append({"set": int(sid), **solution_document(s, doc["epoch"])})
+    return out or None
+
+
 def gather(doc, tape, config, tape_name, labels_path=None, truth_path=None, filter_series=True) -> ReportInputs:
     """Everything the figures need, from a solution, its tape and labels."""
     from spintrack.filters.estimation import observations
@@ -237,6 +258,8 @@ def gather(doc, tape, config, tape_name, labels_path=None, truth_path=None, filt
         sigma_us=sigma_us, pulse_t_s=np.asarray(tape.t)[idx], pulse_source=[sources[i] for i in idx],
         pulse_slit=np.asarray(slits)[idx], pulse_set=np.asarray(tape.set_id)[idx], labels_from=where, truth=truth,
         metadata=dict(getattr(tape, "metadata", None) or {}))
+    if not is_filter(doc) and not doc.get("sets") and doc.get("model", "fixed-axis") == "fixed-axis":
+        inputs.per_set = per_set_solutions(doc, obs, config)
     if is_filter(doc) and filter_series:
         inputs.filter_series = rerun_filter(doc, tape, config, truth)
         mean_file = (doc.get("consistency") or {}).get("nis_mean")
