@@ -4,6 +4,7 @@
 
     spintrack report SOLUTION.json --tape TAPE --plots DIR [--config CFG]
                      [--labels IDS.csv] [--truth TRUTH.json] [--no-filter-rerun]
+                     [--vector svg|pdf]
 
 Draws the PNG figures of :mod:`spintrack.filters.report.figures` into ``DIR`` with
 ``DIR/report.md`` linking them. The configuration defaults to the one the
@@ -45,12 +46,24 @@ def register(subparsers) -> None:
                                    "orbit, a simulate-nav truth (its orbit block): the position error along the arc")
     p.add_argument("--no-filter-rerun", action="store_true",
                    help="filter solutions: skip re-running the filter for the per-update NIS series")
+    p.add_argument("--vector", choices=("svg", "pdf"),
+                   help="also write every figure in this vector format beside its PNG (same name)")
     p.add_argument("--quiet", action="store_true", help="nothing on standard error but errors")
     p.set_defaults(func=cmd_report, paths=(("solution", "tape", "config", "labels", "truth"), ("plots",)),
                    out_dirs=("plots",))
 
 
 def cmd_report(args) -> int:
+    from spintrack.filters.report.figures import VECTOR_FORMAT
+
+    token = VECTOR_FORMAT.set(getattr(args, "vector", None))
+    try:
+        return _cmd_report(args)
+    finally:
+        VECTOR_FORMAT.reset(token)
+
+
+def _cmd_report(args) -> int:
     from pathlib import Path
 
     from spintrack.filters.report import inputs as report_inputs

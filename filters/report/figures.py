@@ -24,11 +24,13 @@ Each ``figure_X(inp)`` builds the matplotlib Figure in the house style of
 :mod:`spintrack.filters.report.style` (6.5 in wide at 200 dpi, constrained layout, legends outside
 the axes, stars named and coloured by their HIP number, titles naming the spacecraft and pass) and
 returns it with the statistics the summary quotes (or None); ``plot_X(inp, path)`` saves it as a PNG
-and returns the statistics. The residual-means figure marks with a star the groups
+(and beside it as SVG or PDF while :data:`VECTOR_FORMAT` is set: ``report --vector``) and returns
+the statistics. The residual-means figure marks with a star the groups
 :func:`significant_means` finds, the test report.md lists them by.
 """
 from __future__ import annotations
 
+import contextvars
 import math
 
 import numpy as np
@@ -38,6 +40,7 @@ from spintrack.filters.report.inputs import ReportInputs
 
 ARCSEC = 3600.0
 FIGURE_DPI = st.DPI
+VECTOR_FORMAT = contextvars.ContextVar("VECTOR_FORMAT", default=None)   # "svg" or "pdf": also written
 
 
 def _plt():
@@ -98,6 +101,10 @@ def _save(fig, path, close=True):
     buf = io.BytesIO()
     with st.house():
         fig.savefig(buf, format="png", dpi=FIGURE_DPI)
+        vector = VECTOR_FORMAT.get()
+        if vector:
+            with atomic_write(path.with_suffix("." + vector), mode="wb") as handle:
+                fig.savefig(handle, format=vector, dpi=FIGURE_DPI)
     if close:
         _plt().close(fig)
     buf.seek(0)
