@@ -254,3 +254,45 @@ def test_batch_sky_track_solves_the_sets_when_the_file_has_none_and_marks_the_tr
         assert {"set 1", "set 2"} <= {t.get_text() for t in ax.texts}
     finally:
         _close(fig)
+
+
+def test_pulse_map_boundary_is_dotted_on_the_png_and_the_legend_separates_identity_from_code(reports):
+    """The pulse map's data-set boundary of the two-set pass: one horizontal line at the first scan
+    of set 2 less half a scan, the scan counted here from the truth's spin azimuth (s0 + sdot t +
+    sddot t^2/2, revolutions of set 1's pulses); in the saved PNG (read with PIL) that pixel row is
+    broken into many short dark runs (dotted at print size, a solid line is one run); the legend
+    names the stars once each and the filled/open triplet code in entries of its own."""
+    from PIL import Image
+
+    inp, out, figs = reports["batch"]
+    d, scenario, sim, tape, cfg = reports["pass2"]
+    fig = figs["pulse_map"]
+    ax = fig.axes[1]
+    tp = sim.truth["parameters"]
+    t = np.asarray(inp.pulse_t_s)
+    s = tp["s0_deg"] + tp["sdot_deg_s"] * t + 0.5 * tp["sddot_deg_s2"] * t ** 2
+    rev = np.floor(s / 360.0)
+    y_expected = len(np.unique(rev[inp.pulse_set == 1])) - 0.5
+    hlines = [ln for ln in ax.get_lines() if list(ln.get_xdata()) == [0, 1]]     # axhline: axes x from 0 to 1
+    assert [float(ln.get_ydata()[0]) for ln in hlines] == [y_expected]
+    with style.house():
+        fig.canvas.draw()
+    with Image.open(out / "pulse_map.png") as img:
+        grey = np.asarray(img.convert("L"), dtype=float)
+    x0, y_disp = ax.transData.transform((0.0, y_expected))
+    x1, _ = ax.transData.transform((360.0, y_expected))
+    row = int(round(grey.shape[0] - y_disp))
+    best = 0
+    for r in (row - 1, row, row + 1):       # the line's centre pixel row
+        dark = grey[r, int(x0) + 3:int(x1) - 3] < 128
+        runs = np.diff(np.concatenate([[0], dark.astype(int), [0]]))
+        starts, ends = np.flatnonzero(runs == 1), np.flatnonzero(runs == -1)
+        if len(starts) > best:
+            best, lengths = len(starts), ends - starts
+    assert best > 100 and np.median(lengths) <= 4, (best, np.median(lengths))
+    labels = [t.get_text() for t in fig.legends[0].get_texts()]
+    stars = [lab for lab in labels if "HIP" in lab]
+    assert len(stars) == len(set(stars)) and stars
+    assert not any("triplet" in lab or "pair" in lab for lab in stars)
+    assert "filled: full triplet (slits 1, 2, 3) in the scan" in labels and "open: single pulse or pair" in labels
+    assert "data-set boundary" in labels
