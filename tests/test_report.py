@@ -95,7 +95,7 @@ def test_batch_report_figures_and_summary(pass2):
                  "--truth", str(d / "truth.json"), "--quiet"]) == 0
     text = _check_report_dir(out, ["residuals", "residual_means", "pulse_map", "sky_track"])
     # the residuals the report recomputes are those the solver minimised
-    m = re.search(r"recomputed RMS residual ([\d.]+) us \(file: ([\d.]+) us\)", text)
+    m = re.search(r"recomputed RMS residual ([\d.]+) \u00b5s \(file: ([\d.]+) \u00b5s\)", text)
     assert m and abs(float(m.group(1)) - float(m.group(2))) <= 0.1, m and m.groups()
     assert "spin axis of 2 data sets" in text
     # ra/dec are derived from xi1, xi2 (not 'fixed'), their sigma the xi covariance propagated: on this

@@ -204,7 +204,7 @@ def test_residual_means_marks_the_groups_report_md_names(reports):
     inp = ri.gather(doc, shifted, cfg, "shifted", truth_path=str(d / "truth.json"))
     text = rs.summary_markdown(inp, {}, {})
     line = [ln for ln in text.splitlines() if ln.startswith("- mean residuals beyond")][0]
-    named = re.findall(r"(HIP \d+|\w+) slit (\d) ([+-][\d.]+) \+- ", line)
+    named = re.findall(r"(HIP \d+|\w+) slit (\d) ([+-][\d.]+) \u00b1 ", line)
     assert ("HIP 32349", "1") in [(s, j) for s, j, _ in named], line
     fig = _built(rf.figure_residual_means, inp)
     xs, ticks = _marked(fig)

@@ -76,8 +76,8 @@ def reports(tmp_path_factory):
     assert main(["report", str(out / "new.json"), "--plots", str(out / "new"), "--truth", str(out / "truth.json"),
                  "--quiet"]) == 0
     assert main(["report", str(out / "old.json"), "--plots", str(out / "old"), "--truth", str(out / "truth.json"),
-                 "--quiet"]) == 0
-    assert main(["report", str(out / "new.json"), "--plots", str(out / "bare"), "--quiet"]) == 0
+                 "--quiet", "--vector", "pdf"]) == 0
+    assert main(["report", str(out / "new.json"), "--plots", str(out / "bare"), "--quiet", "--vector", "svg"]) == 0
     return out, new, old
 
 
@@ -200,31 +200,29 @@ def test_orbit_options_and_reader(reports, tmp_path, capsys):
     assert OrbitSolution.from_json(new).to_json() == new
 
 
-@pytest.mark.parametrize("fmt", ["svg", "pdf"])
-def test_vector_copies_of_every_figure_on_request(reports, tmp_path, fmt):
-    """``report --vector svg|pdf`` (issue 18, house style: SVG/PDF on request): beside every PNG a
-    vector file of the same figure, its page the PNG's size in points (pixels / 200 dpi x 72, read
-    from the PNG with PIL and from the SVG's width/height or the PDF's MediaBox, not from matplotlib);
-    without the option no vector file is written."""
+def test_vector_copies_of_every_figure_on_request(reports):
+    """``report --vector svg|pdf`` (issue 18, house style: SVG/PDF on request; the fixture's "bare" report
+    asked for SVG, "old" for PDF): beside every PNG a vector file of the same figure, its page the PNG's
+    size in points (pixels / 200 dpi x 72, read from the PNG with PIL and from the SVG's width/height or
+    the PDF's MediaBox, not from matplotlib); without the option ("new") no vector file is written."""
     import re as _re
 
     from PIL import Image
 
     out, _, _ = reports
-    plots = tmp_path / "v"
-    assert main(["report", str(out / "new.json"), "--plots", str(plots), "--truth", str(out / "truth.json"),
-                 "--quiet", "--vector", fmt]) == 0
-    pngs = sorted(plots.glob("*.png"))
-    assert len(pngs) == 3 and sorted(plots.glob(f"*.{fmt}")) == [p.with_suffix(f".{fmt}") for p in pngs]
-    for png in pngs:
-        with Image.open(png) as img:
-            w_pt, h_pt = (n / 200.0 * 72.0 for n in img.size)
-        data = png.with_suffix(f".{fmt}").read_bytes()
-        if fmt == "svg":
-            m = _re.search(rb'<svg[^>]*\swidth="([\d.]+)pt"\s+height="([\d.]+)pt"', data)
-        else:
-            assert data.startswith(b"%PDF-")
-            m = _re.search(rb"/MediaBox\s*\[\s*0\s+0\s+([\d.]+)\s+([\d.]+)\s*\]", data)
-        assert m, png.name
-        assert abs(float(m[1]) - w_pt) < 0.5 and abs(float(m[2]) - h_pt) < 0.5, (png.name, m[1], m[2], w_pt, h_pt)
+    for folder, fmt in (("bare", "svg"), ("old", "pdf")):
+        plots = out / folder
+        pngs = sorted(plots.glob("*.png"))
+        assert len(pngs) >= 2 and sorted(plots.glob(f"*.{fmt}")) == [p.with_suffix(f".{fmt}") for p in pngs]
+        for png in pngs:
+            with Image.open(png) as img:
+                w_pt, h_pt = (n / 200.0 * 72.0 for n in img.size)
+            data = png.with_suffix(f".{fmt}").read_bytes()
+            if fmt == "svg":
+                m = _re.search(rb'<svg[^>]*\swidth="([\d.]+)pt"\s+height="([\d.]+)pt"', data)
+            else:
+                assert data.startswith(b"%PDF-")
+                m = _re.search(rb"/MediaBox\s*\[\s*0\s+0\s+([\d.]+)\s+([\d.]+)\s*\]", data)
+            assert m, png.name
+            assert abs(float(m[1]) - w_pt) < 0.5 and abs(float(m[2]) - h_pt) < 0.5, (png.name, m[1], m[2], w_pt, h_pt)
     assert not list((out / "new").glob("*.svg")) and not list((out / "new").glob("*.pdf"))

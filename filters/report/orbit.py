@@ -427,7 +427,7 @@ def summary_markdown(inp: OrbitInputs, figures: dict, stats: dict) -> str:
     arc = doc.get("arc_tdb_s")
     if arc is not None:
         lines.append(f"| arc | {arc[0]:.0f} to {arc[1]:.0f} TDB s after the epoch ({(arc[1] - arc[0]) / 3600:.2f} h) |")
-    lines.append(f"| RMS residual | {doc['rms_residual_us']:.3f} us |" if doc.get("rms_residual_us") is not None
+    lines.append(f"| RMS residual | {doc['rms_residual_us']:.3f} {st.US} |" if doc.get("rms_residual_us") is not None
                  else "| RMS residual | - |")
     lines.append(f"| variance factor | {vf:.4f} |" if vf is not None else "| variance factor | - |")
     for k, label in (("n_used", "egress transits used"), ("iterations", "iterations")):
@@ -473,12 +473,12 @@ def summary_markdown(inp: OrbitInputs, figures: dict, stats: dict) -> str:
     lines += _arc_lines(inp)
     table = residual_table(inp)
     if table:
-        lines += ["", "## Egress residuals", "", "| night | slit | n | mean (us) | RMS (us) |", "|---|---|---|---|---|"]
+        lines += ["", "## Egress residuals", "", f"| night | slit | n | mean ({st.US}) | RMS ({st.US}) |", "|---|---|---|---|---|"]
         for r in table:
             lines.append(f"| {r['night']} | {r['slit']} | {r['n']} | {r['mean_us']:+.3f} | {r['rms_us']:.3f} |")
     corr = doc.get("corrections_us") or []
     if corr:
-        lines += ["", "## Time corrections", "", "| day | slit | value (us) | 1-sigma (us) |", "|---|---|---|---|"]
+        lines += ["", "## Time corrections", "", f"| day | slit | value ({st.US}) | 1{st.SIGMA} ({st.US}) |", "|---|---|---|---|"]
         for c in corr:
             sg = "-" if c.get("sigma") is None else f"{c['sigma']:.3f}"
             lines.append(f"| {c.get('day')} | {c.get('slit')} | {c.get('value', float('nan')):+.3f} | {sg} |")

@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from spintrack.filters.report import figures as fg
+from spintrack.filters.report import style as st
 from spintrack.filters.report.inputs import ReportInputs
 
 FIGURE_CAPTIONS = {
@@ -93,8 +94,8 @@ def _transit_lines(inp: ReportInputs, stats: dict) -> list:
     srcs = sorted({s for s, u in zip(inp.source, used) if u})
     lines = ["", "## Transits", "",
              f"- {int(used.sum())} transits used of {len(inp.source)} labelled ({doc.get('n_pulses')} pulses on the tape); "
-             f"recomputed RMS residual {rms:.1f} us (file: {file_rms:.1f} us); "
-             f"3-sigma band +-{3 * inp.sigma_us:.0f} us.",
+             f"recomputed RMS residual {rms:.1f} {st.US} (file: {file_rms:.1f} {st.US}); "
+             f"3{st.SIGMA} band {st.PLUS_MINUS}{3 * inp.sigma_us:.0f} {st.US}.",
              f"- sources used ({len(srcs)}): {', '.join(srcs)}.",
              f"- rejected transits: {int(inp.rejected.sum())}"
              + (f" (e.g. tape rows {', '.join(str(e['row']) for e in doc.get('rejected', [])[:8])})"
@@ -105,7 +106,8 @@ def _transit_lines(inp: ReportInputs, stats: dict) -> list:
     lines.append(f"- mean residuals beyond {fg.SIGNIFICANT_K:g} standard errors (of {len(means)} source/slit groups "
                  f"with >= {fg.SIGNIFICANT_MIN_N} transits; "
                  f"{0.0027 * len(means):.1f} expected by chance): " + (", ".join(
-        f"{r['source']} slit {r['slit']} {r['mean_us']:+.1f} +- {r['standard_error_us']:.1f} us" for r in big[:10])
+        f"{r['source']} slit {r['slit']} {r['mean_us']:+.1f} {st.PLUS_MINUS} {r['standard_error_us']:.1f} {st.US}"
+        for r in big[:10])
         if big else "none") + ".")
     if "pulse_map" in stats:
         pm = stats["pulse_map"]
@@ -126,7 +128,7 @@ def _consistency_lines(inp: ReportInputs, stats: dict) -> list:
     verdicts = []
     if doc.get("variance_factor") is not None:
         verdicts.append(f"- batch variance factor {doc['variance_factor']:.3f} (1 when the a-priori sigma "
-                        f"{doc.get('transit_sigma_us')} us is right).")
+                        f"{doc.get('transit_sigma_us')} {st.US} is right).")
     if cons.get("nis_mean") is not None:
         # a gated filter's NIS is a truncated chi-square: judge it by the bounds of that distribution
         # (filters/estimation/consistency.py) where the solution has them, else by the plain chi-square bounds
