@@ -199,6 +199,11 @@ def test_demo_runs_every_stage_and_checks_truth(tmp_path, capsys):
     for name in ("read back", "identify", "solve", "track", "report", "report (filter)"):
         assert f"\n{name}: PASS" in "\n" + out, (name, out)
     assert "demo: 6 of 6 checks PASS" in out
+    # the batch report marks the truth and draws the axis set by set (solved by the report: the
+    # solution has no per-set solutions), with the identification's labels (issue 18)
+    md = (tmp_path / "plots" / "report.md").read_text()
+    assert "Labels from labels ids.csv" in md and "Against the simulation truth" in md, md
+    assert "spin axis of 2 data sets" in md, md
     doc = json.loads((tmp_path / "solution.json").read_text())
     truth = json.loads((tmp_path / "truth.json").read_text())["parameters"]
     # the verdict is the solution's: every free parameter within 4 sigma of the truth
