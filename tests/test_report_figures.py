@@ -1,5 +1,5 @@
 """The report's figures are fit for a report (issue 18): every PNG ``spintrack report`` writes has
-exactly its figure's size x dpi pixels and at least 150 dpi (read back with PIL, not the writer); no
+exactly its figure's size x dpi pixels and at least 200 dpi (read back with PIL, not the writer); no
 artist of any figure falls outside the canvas (the figure's tight bounding box lies inside it), no
 legend lies on an axes, and the sky track's ellipses lie inside their axes; a star has the same colour
 in two reports whose star sets differ (so its rank among the sources differs); the residual-means
@@ -90,7 +90,8 @@ def test_every_png_is_size_times_dpi(reports, which):
         w_in, h_in = figs[png.stem].get_size_inches()
         with Image.open(png) as img:
             size, dpi = img.size, img.info.get("dpi")
-        assert dpi is not None and min(dpi) >= 150, f"{png.name}: dpi {dpi}"
+        # issue 18: >= 200 dpi (pHYs holds whole pixels per metre: 7874 /m reads back as 199.9996 dpi)
+        assert dpi is not None and min(dpi) >= 199.99, f"{png.name}: dpi {dpi}"
         assert size == (round(w_in * dpi[0]), round(h_in * dpi[1])), f"{png.name}: {size} px, {w_in}x{h_in} in at {dpi}"
         assert w_in == pytest.approx(style.WIDTH_IN), f"{png.name}: {w_in} in wide"
 
