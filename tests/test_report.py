@@ -98,6 +98,18 @@ def test_batch_report_figures_and_summary(pass2):
     m = re.search(r"recomputed RMS residual ([\d.]+) \u00b5s \(file: ([\d.]+) \u00b5s\)", text)
     assert m and abs(float(m.group(1)) - float(m.group(2))) <= 0.1, m and m.groups()
     assert "spin axis of 2 data sets" in text
+    # sources by their proper names from data/catalog/star_names.csv beside the HIP number (issue 18)
+    import csv
+
+    from spintrack.models.paths import data_dir as _dd
+
+    with open(_dd() / "catalog" / "star_names.csv", newline="") as fh:
+        names = {f"HIP {r['hip']}": r["name"] for r in csv.DictReader(ln for ln in fh if not ln.startswith("#"))}
+    used = re.search(r"- sources used \(\d+\): (.*)\.\n", text).group(1).split(", ")
+    assert f"{names[SIRIUS]} ({SIRIUS})" in used
+    for entry in used:
+        hip = re.search(r"HIP \d+", entry).group(0)
+        assert entry == (f"{names[hip]} ({hip})" if hip in names else hip), entry
     # ra/dec are derived from xi1, xi2 (not 'fixed'), their sigma the xi covariance propagated: on this
     # axis near the pole sigma_dec = |d dec/d xi| sigma_xi, computed here from the analytic k3(xi1, xi2)
     p, cov = doc["parameters"], doc["covariance"]

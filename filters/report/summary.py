@@ -96,7 +96,7 @@ def _transit_lines(inp: ReportInputs, stats: dict) -> list:
              f"- {int(used.sum())} transits used of {len(inp.source)} labelled ({doc.get('n_pulses')} pulses on the tape); "
              f"recomputed RMS residual {rms:.1f} {st.US} (file: {file_rms:.1f} {st.US}); "
              f"3{st.SIGMA} band {st.PLUS_MINUS}{3 * inp.sigma_us:.0f} {st.US}.",
-             f"- sources used ({len(srcs)}): {', '.join(srcs)}.",
+             f"- sources used ({len(srcs)}): {', '.join(st.star_label(x) for x in srcs)}.",
              f"- rejected transits: {int(inp.rejected.sum())}"
              + (f" (e.g. tape rows {', '.join(str(e['row']) for e in doc.get('rejected', [])[:8])})"
                 if doc.get("rejected") else "") + "."]
