@@ -1,5 +1,5 @@
 """The report's figures are fit for a report (issue 18): every PNG ``spintrack report`` writes has
-exactly its figure's size x dpi pixels and at least 150 dpi (read back with PIL, not the writer); no
+exactly its figure's size x dpi pixels and at least 200 dpi (read back with PIL, not the writer); no
 artist of any figure falls outside the canvas (the figure's tight bounding box lies inside it), no
 legend lies on an axes, and the sky track's ellipses lie inside their axes; a star has the same colour
 in two reports whose star sets differ (so its rank among the sources differs); the residual-means
@@ -90,7 +90,8 @@ def test_every_png_is_size_times_dpi(reports, which):
         w_in, h_in = figs[png.stem].get_size_inches()
         with Image.open(png) as img:
             size, dpi = img.size, img.info.get("dpi")
-        assert dpi is not None and min(dpi) >= 150, f"{png.name}: dpi {dpi}"
+        # issue 18: >= 200 dpi (pHYs holds whole pixels per metre: 7874 /m reads back as 199.9996 dpi)
+        assert dpi is not None and min(dpi) >= 199.99, f"{png.name}: dpi {dpi}"
         assert size == (round(w_in * dpi[0]), round(h_in * dpi[1])), f"{png.name}: {size} px, {w_in}x{h_in} in at {dpi}"
         assert w_in == pytest.approx(style.WIDTH_IN), f"{png.name}: {w_in} in wide"
 
@@ -204,7 +205,7 @@ def test_residual_means_marks_the_groups_report_md_names(reports):
     inp = ri.gather(doc, shifted, cfg, "shifted", truth_path=str(d / "truth.json"))
     text = rs.summary_markdown(inp, {}, {})
     line = [ln for ln in text.splitlines() if ln.startswith("- mean residuals beyond")][0]
-    named = re.findall(r"(HIP \d+|\w+) slit (\d) ([+-][\d.]+) \+- ", line)
+    named = re.findall(r"(HIP \d+|\w+) slit (\d) ([+-][\d.]+) \u00b1 ", line)
     assert ("HIP 32349", "1") in [(s, j) for s, j, _ in named], line
     fig = _built(rf.figure_residual_means, inp)
     xs, ticks = _marked(fig)
@@ -219,3 +220,80 @@ def test_residual_means_marks_the_groups_report_md_names(reports):
     sirius = ticks.index("Sirius (HIP 32349)")
     for j in (1, 2, 3):
         assert any(abs(x - (sirius + (j - 2) * width)) < 1e-9 for x in xs), (j, xs)
+
+
+def test_batch_sky_track_solves_the_sets_when_the_file_has_none_and_marks_the_truth(reports):
+    """A solution without per-set solutions (``solve`` without ``--per-set``, as the demo writes it):
+    the report solves each data set alone, and gets the axes ``solve --per-set`` gets (the fixture's
+    per-set document, computed by the test's own call); every set's axis lies within 4 sigma of the
+    simulation truth; the figure draws each set's ellipse inside the axes and the truth marker."""
+    from matplotlib.patches import Ellipse
+
+    d, scenario, sim, tape, cfg = reports["pass2"]
+    with_sets = reports["batch"][0].solution
+    doc = _solve(tape, sim, cfg, per_set=False)
+    assert "sets" not in doc
+    inp = ri.gather(doc, tape, cfg, "tape.csv", truth_path=str(d / "truth.json"))
+    assert inp.per_set is not None and [e["set"] for e in inp.per_set] == [e["set"] for e in with_sets["sets"]]
+    truth = sim.truth["parameters"]
+    for mine, ref in zip(inp.per_set, with_sets["sets"]):
+        for k in ("xi1_deg", "xi2_deg"):
+            assert abs(mine["parameters"][k] - ref["parameters"][k]) < 1e-8, (mine["set"], k)
+            assert abs(mine["parameters"][k] - truth[k]) < 4 * mine["sigma"][k], (mine["set"], k)
+    fig = _built(rf.figure_sky_track, inp)
+    try:
+        renderer = fig.canvas.get_renderer()
+        ax = fig.axes[0]
+        box = ax.get_window_extent(renderer)
+        ellipses = [p for p in ax.patches if isinstance(p, Ellipse)]
+        assert len(ellipses) == len(inp.per_set) + 1
+        for e in ellipses:
+            eb = e.get_window_extent(renderer)
+            assert box.x0 - 0.5 <= eb.x0 and eb.x1 <= box.x1 + 0.5 and box.y0 - 0.5 <= eb.y0 and eb.y1 <= box.y1 + 0.5
+        assert "truth" in _line_colours(fig)
+        assert "solved alone by the report" in ax.get_xlabel()
+        assert {"set 1", "set 2"} <= {t.get_text() for t in ax.texts}
+    finally:
+        _close(fig)
+
+
+def test_pulse_map_boundary_is_dotted_on_the_png_and_the_legend_separates_identity_from_code(reports):
+    """The pulse map's data-set boundary of the two-set pass: one horizontal line at the first scan
+    of set 2 less half a scan, the scan counted here from the truth's spin azimuth (s0 + sdot t +
+    sddot t^2/2, revolutions of set 1's pulses); in the saved PNG (read with PIL) that pixel row is
+    broken into many short dark runs (dotted at print size, a solid line is one run); the legend
+    names the stars once each and the filled/open triplet code in entries of its own."""
+    from PIL import Image
+
+    inp, out, figs = reports["batch"]
+    d, scenario, sim, tape, cfg = reports["pass2"]
+    fig = figs["pulse_map"]
+    ax = fig.axes[1]
+    tp = sim.truth["parameters"]
+    t = np.asarray(inp.pulse_t_s)
+    s = tp["s0_deg"] + tp["sdot_deg_s"] * t + 0.5 * tp["sddot_deg_s2"] * t ** 2
+    rev = np.floor(s / 360.0)
+    y_expected = len(np.unique(rev[inp.pulse_set == 1])) - 0.5
+    hlines = [ln for ln in ax.get_lines() if list(ln.get_xdata()) == [0, 1]]     # axhline: axes x from 0 to 1
+    assert [float(ln.get_ydata()[0]) for ln in hlines] == [y_expected]
+    with style.house():
+        fig.canvas.draw()
+    with Image.open(out / "pulse_map.png") as img:
+        grey = np.asarray(img.convert("L"), dtype=float)
+    x0, y_disp = ax.transData.transform((0.0, y_expected))
+    x1, _ = ax.transData.transform((360.0, y_expected))
+    row = int(round(grey.shape[0] - y_disp))
+    best = 0
+    for r in (row - 1, row, row + 1):       # the line's centre pixel row
+        dark = grey[r, int(x0) + 3:int(x1) - 3] < 128
+        runs = np.diff(np.concatenate([[0], dark.astype(int), [0]]))
+        starts, ends = np.flatnonzero(runs == 1), np.flatnonzero(runs == -1)
+        if len(starts) > best:
+            best, lengths = len(starts), ends - starts
+    assert best > 100 and np.median(lengths) <= 4, (best, np.median(lengths))
+    labels = [t.get_text() for t in fig.legends[0].get_texts()]
+    stars = [lab for lab in labels if "HIP" in lab]
+    assert len(stars) == len(set(stars)) and stars
+    assert not any("triplet" in lab or "pair" in lab for lab in stars)
+    assert "filled: full triplet (slits 1, 2, 3) in the scan" in labels and "open: single pulse or pair" in labels
+    assert "data-set boundary" in labels

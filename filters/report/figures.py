@@ -24,11 +24,13 @@ Each ``figure_X(inp)`` builds the matplotlib Figure in the house style of
 :mod:`spintrack.filters.report.style` (6.5 in wide at 200 dpi, constrained layout, legends outside
 the axes, stars named and coloured by their HIP number, titles naming the spacecraft and pass) and
 returns it with the statistics the summary quotes (or None); ``plot_X(inp, path)`` saves it as a PNG
-and returns the statistics. The residual-means figure marks with a star the groups
+(and beside it as SVG or PDF while :data:`VECTOR_FORMAT` is set: ``report --vector``) and returns
+the statistics. The residual-means figure marks with a star the groups
 :func:`significant_means` finds, the test report.md lists them by.
 """
 from __future__ import annotations
 
+import contextvars
 import math
 
 import numpy as np
@@ -38,6 +40,7 @@ from spintrack.filters.report.inputs import ReportInputs
 
 ARCSEC = 3600.0
 FIGURE_DPI = st.DPI
+VECTOR_FORMAT = contextvars.ContextVar("VECTOR_FORMAT", default=None)   # "svg" or "pdf": also written
 
 
 def _plt():
@@ -98,6 +101,10 @@ def _save(fig, path, close=True):
     buf = io.BytesIO()
     with st.house():
         fig.savefig(buf, format="png", dpi=FIGURE_DPI)
+        vector = VECTOR_FORMAT.get()
+        if vector:
+            with atomic_write(path.with_suffix("." + vector), mode="wb") as handle:
+                fig.savefig(handle, format=vector, dpi=FIGURE_DPI)
     if close:
         _plt().close(fig)
     buf.seek(0)
@@ -333,11 +340,8 @@ def axis_points(doc):
     """Per-set (or the single) spin axes: list of {label, xi1, xi2, cov(2x2 deg^2) or None}."""
     pts = []
     for entry in doc.get("sets") or []:
-        p, sg = entry["parameters"], entry.get("sigma") or {}
-        cov = None
-        if sg.get("xi1_deg") and sg.get("xi2_deg"):
-            cov = np.diag([sg["xi1_deg"] ** 2, sg["xi2_deg"] ** 2])
-        pts.append({"label": f"set {entry['set']}", "xi1": p["xi1_deg"], "xi2": p["xi2_deg"], "cov": cov})
+        p = entry["parameters"]
+        pts.append({"label": f"set {entry['set']}", "xi1": p["xi1_deg"], "xi2": p["xi2_deg"], "cov": _xi_cov(entry)})
     return pts
 
 
@@ -409,7 +413,7 @@ def figure_sky_track(inp: ReportInputs):
     _plt()
     plt = _plt()
     doc = inp.solution
-    pts = axis_points(doc)
+    pts = axis_points(doc) or axis_points({"sets": inp.per_set or []})   # computed by the report when absent
     p = doc["parameters"]
     whole = {"label": "all sets" if pts else "solution", "xi1": p["xi1_deg"], "xi2": p["xi2_deg"], "cov": _xi_cov(doc)}
     vecs = np.array([_axis_xyz(q["xi1"], q["xi2"]) for q in pts] or [_axis_xyz(whole["xi1"], whole["xi2"])])
@@ -458,6 +462,8 @@ def figure_sky_track(inp: ReportInputs):
     note = f"mean axis RA {ra:.4f}{st.DEGREE}, Dec {dec:.4f}{st.DEGREE}; ellipses 1{st.SIGMA}"
     if outside:
         note += f"; {outside} early filter updates outside the view"
+    if pts and not doc.get("sets"):
+        note += "\n(per-set axes: each data set solved alone by the report, the solution's free set)"
     if not pts and not has_track:
         note += "\n(no per-set solutions: run solve --per-set)"
     ax.set_xlabel("east of mean axis (arcsec)\n" + note)
