@@ -24,7 +24,7 @@ FOLDERS = {"spintrack": ROOT / "spintrack", "spintrack.filters": ROOT / "filters
 DATA = ROOT / "data"          # installed as spintrack.data: package data, no code
 
 # filters/ stages, lowest first: a module may import its own stage and the ones below, never one above
-STAGES = {"io": 1, "estimation": 2, "identify": 3, "scanner": 4, "explorer": 4, "navigation": 5, "report": 6, "cli": 7}
+STAGES = {"io": 1, "estimation": 2, "identify": 3, "scanner": 4, "explorer": 4, "navigation": 5, "report": 6, "campaign": 6, "cli": 7}
 
 
 def _modules() -> dict[str, Path]:

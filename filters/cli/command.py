@@ -13,10 +13,10 @@ import argparse
 import sys
 
 from spintrack import __version__
-from spintrack.filters.cli import demo, export, identify, navigate, report, simulate, solve, track
+from spintrack.filters.cli import campaign, demo, export, identify, navigate, report, simulate, solve, track
 from spintrack.filters.cli.common import EXIT_FAILURE, EXIT_INPUT, UsageError, check_paths, prepare_outputs
 
-COMMANDS = (simulate, demo, identify, solve, track, report, navigate, export)
+COMMANDS = (simulate, demo, identify, solve, track, report, navigate, export, campaign)
 
 
 def _parser() -> argparse.ArgumentParser:
