@@ -75,6 +75,7 @@ nav:
       - guide.md
       - cli.md
       - cli-reference.md
+      - campaigns.md
       - testing.md
       - performance.md
   - API reference:
@@ -90,5 +91,6 @@ nav:
       - reference/spintrack.filters.explorer.md
       - reference/spintrack.filters.navigation.md
       - reference/spintrack.filters.report.md
+      - reference/spintrack.filters.campaign.md
       - reference/spintrack.filters.cli.md
       - reference/spintrack.data.md
