@@ -1,7 +1,7 @@
 """One campaign task: one tape through the stages (identify, solve, track), on a Dask worker.
 
 :func:`run_task` takes a :class:`~spintrack.filters.campaign.spec.Task` and returns a plain dict: the
-status (``ok`` or ``failed`` with its reason), the table rows (:mod:`.rows`) and the per-tape output
+status (``ok`` or ``failed`` with its reason), the table rows (:mod:`.table`) and the per-tape output
 files as text (``ids.csv``, ``solution.json``, ``track.json``, for a simulation ``tape.csv`` and
 ``truth.json``). The worker writes nothing: the client writes the files (atomically, under
 ``DIR/tapes/KEY/``), so a worker needs only the tapes and the configuration, not the output folder,
