@@ -124,6 +124,53 @@ def test_an_unreadable_tape_is_a_failed_row_and_the_others_finish(simulated, clu
         assert abs(r[f"solve_{name}"] - truth) < 4 * r[f"solve_{name}_sigma"]
 
 
+def test_a_worker_killed_mid_task_loses_nothing_and_duplicates_nothing(cluster, tmp_path):
+    """SIGKILL the worker process running a task: Dask reruns the task on the other worker, its result is
+    saved once, and the table has each tape exactly once."""
+    import os
+    import signal
+    import threading
+    import time
+
+    toml = _write(tmp_path / "kill.toml", """
+        [campaign]
+        config = "ats3-scns"
+        scenarios = ["ats3-day269"]
+        seeds = [21, 22, 23, 24]
+        sets = 1
+        stages = ["identify"]
+        """)
+    campaign = read_campaign(toml)
+    keys = {f"spintrack-campaign-{t.key}" for t in campaign.tasks}
+    done = {}
+    runner = threading.Thread(target=lambda: done.update(report=run_campaign(
+        campaign, tmp_path / "out", scheduler=cluster.scheduler_address, quiet=True)))
+    with distributed.Client(cluster.scheduler_address) as client:
+        runner.start()
+        killed = None
+        deadline = time.monotonic() + 120
+        while killed is None and time.monotonic() < deadline and runner.is_alive():
+            for worker, running in client.processing().items():
+                if keys & set(running):
+                    pid = client.run(os.getpid, workers=[worker])[worker]
+                    victim = next(iter(keys & set(running)))
+                    os.kill(pid, signal.SIGKILL)
+                    killed = (pid, victim.removeprefix("spintrack-campaign-"))
+                    break
+            time.sleep(0.02)
+        runner.join(timeout=300)
+    assert killed is not None and not runner.is_alive()
+    report = done["report"]
+    assert (report.computed, report.ok, report.failed, report.lost) == (4, 4, 0, 0)
+    rows = pq.read_table(tmp_path / "out" / "campaign.parquet").to_pylist()
+    keys = [(r["level"], r["tape"], r["set"]) for r in rows]
+    assert len(keys) == len(set(keys)) == 8 and all(r["status"] == "ok" for r in rows)
+    import json
+
+    saved = json.loads((tmp_path / "out" / "tapes" / killed[1] / "result.json").read_text())
+    assert saved["status"] == "ok" and saved["pid"] != killed[0]      # run again, by another process
+
+
 @pytest.mark.parametrize("line, key", [
     ('seeds = "many"', "seeds"),
     ("seeds = [1, 1]", "seeds"),

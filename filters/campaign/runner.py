@@ -201,7 +201,8 @@ def run_campaign(campaign, out_dir, scheduler=None, workers=None, quiet=False) -
     started = time.perf_counter()
     out = Path(out_dir)
     tapes = out / "tapes"
-    tapes.mkdir(parents=False, exist_ok=True) if out.is_dir() else (out.mkdir(), tapes.mkdir())
+    out.mkdir(exist_ok=True)
+    tapes.mkdir(exist_ok=True)
     report = Report(tasks=len(campaign.tasks))
     results, pending = {}, []
     for task in campaign.tasks:
