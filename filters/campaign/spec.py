@@ -17,10 +17,11 @@ and the spintrack version (:func:`task_key`). A re-run finds a finished task by 
 >>> [t.name for t in spec.tasks], spec.stages
 (['ats3-day269 seed 5', 'ats3-day269 seed 6', 'ats3-day269 seed 7'], ('identify', 'solve', 'track'))
 >>> _ = (d / "c.toml").write_text('[campaign]\\nconfig = "ats3-scns"\\nscenarios = ["ats3-day269"]\\nseed = 1\\n')
->>> read_campaign(d / "c.toml")
-Traceback (most recent call last):
-...
-spintrack.models.errors.InputError: ...c.toml:4: [campaign] unknown key 'seed' (known: config, ...)
+>>> try:
+...     read_campaign(d / "c.toml")
+... except InputError as exc:
+...     print(exc.line, exc.reason.split(" (known")[0])
+4 [campaign] unknown key 'seed'
 """
 from __future__ import annotations
 
