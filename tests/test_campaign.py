@@ -124,6 +124,21 @@ def test_an_unreadable_tape_is_a_failed_row_and_the_others_finish(simulated, clu
         assert abs(r[f"solve_{name}"] - truth) < 4 * r[f"solve_{name}_sigma"]
 
 
+def test_a_campaign_whose_every_tape_fails_exits_1_with_its_table(cluster, tmp_path, capsys):
+    (tmp_path / "empty.csv").write_text("# format: spintrack-tape/1\n")
+    toml = _write(tmp_path / "all-bad.toml", """
+        [campaign]
+        config = "ats3-scns"
+        tapes = ["empty.csv"]
+        """)
+    rc = main(["campaign", str(toml), "--out", str(tmp_path / "out"), "--scheduler", cluster.scheduler_address])
+    err = capsys.readouterr().err
+    assert rc == 1, err
+    assert "1 tape(s): 0 ok, 1 failed" in err
+    (row,) = pq.read_table(tmp_path / "out" / "campaign.parquet").to_pylist()
+    assert row["status"] == "failed" and row["reason"].startswith(str(tmp_path / "empty.csv"))
+
+
 def test_a_worker_killed_mid_task_loses_nothing_and_duplicates_nothing(cluster, tmp_path):
     """SIGKILL the worker process running a task: Dask reruns the task on the other worker, its result is
     saved once, and the table has each tape exactly once."""
