@@ -1,4 +1,4 @@
-"""Campaign throughput on 1 and 2 warm workers of a LocalCluster (issue 19; ``make bench``, not CI).
+"""Campaign throughput on 1 and 2 warm workers of a LocalCluster (issue 19; run by hand, not by CI or run_all).
 
 For each worker count a LocalCluster is started (processes, one thread each, BLAS pinned), every worker
 is warmed by one task (its first task pays the imports and jax's tracing), then a campaign of ``N``
