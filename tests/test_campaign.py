@@ -140,8 +140,9 @@ def test_a_campaign_whose_every_tape_fails_exits_1_with_its_table(cluster, tmp_p
 
 
 def test_a_worker_killed_mid_task_loses_nothing_and_duplicates_nothing(cluster, tmp_path):
-    """SIGKILL the worker process running a task: Dask reruns the task on the other worker, its result is
-    saved once, and the table has each tape exactly once."""
+    """SIGKILL the worker process running a task: Dask reruns the task on another worker process, its result
+    is saved once, and the table has each tape exactly once (two tapes, so that the warm worker is free to
+    take the lost task while the nanny restarts the killed one)."""
     import os
     import signal
     import threading
@@ -151,7 +152,7 @@ def test_a_worker_killed_mid_task_loses_nothing_and_duplicates_nothing(cluster, 
         [campaign]
         config = "ats3-scns"
         scenarios = ["ats3-day269"]
-        seeds = [21, 22, 23, 24]
+        seeds = [21, 22]
         sets = 1
         stages = ["identify"]
         """)
@@ -176,10 +177,10 @@ def test_a_worker_killed_mid_task_loses_nothing_and_duplicates_nothing(cluster, 
         runner.join(timeout=300)
     assert killed is not None and not runner.is_alive()
     report = done["report"]
-    assert (report.computed, report.ok, report.failed, report.lost) == (4, 4, 0, 0)
+    assert (report.computed, report.ok, report.failed, report.lost) == (2, 2, 0, 0)
     rows = pq.read_table(tmp_path / "out" / "campaign.parquet").to_pylist()
     keys = [(r["level"], r["tape"], r["set"]) for r in rows]
-    assert len(keys) == len(set(keys)) == 8 and all(r["status"] == "ok" for r in rows)
+    assert len(keys) == len(set(keys)) == 4 and all(r["status"] == "ok" for r in rows)
     import json
 
     saved = json.loads((tmp_path / "out" / "tapes" / killed[1] / "result.json").read_text())
