@@ -10,14 +10,13 @@ from __future__ import annotations
 import shutil
 import textwrap
 
+import distributed                  # dependencies of spintrack (pyproject): a missing one fails, never skips
+import pyarrow.parquet as pq
 import pytest
 
-distributed = pytest.importorskip("distributed")
-pq = pytest.importorskip("pyarrow.parquet")
-
-from spintrack.filters.campaign.runner import PINNED, run_campaign  # noqa: E402
-from spintrack.filters.campaign.spec import read_campaign  # noqa: E402
-from spintrack.filters.cli.command import main  # noqa: E402
+from spintrack.filters.campaign.runner import PINNED, run_campaign
+from spintrack.filters.campaign.spec import read_campaign
+from spintrack.filters.cli.command import main
 
 TRUTH = {"xi1_deg": 179.340251, "xi2_deg": -0.626449}      # docs/api.md, 6 decimals (sigma ~ 3e-3 deg)
 FREE = '["xi1_deg", "xi2_deg", "s0_deg", "sdot_deg_s", "sddot_deg_s2", "sigma_deg", "epsilon_deg"]'
