@@ -145,7 +145,7 @@ def test_bundled_configurations_and_scenarios_are_inside_their_ranges():
     from spintrack.filters.io.config import list_configs, load_config
     from spintrack.filters.io.scenarios import list_scenarios, load_scenario
 
-    assert len(list_configs()) == 4 and len(list_scenarios()) == 6
+    assert len(list_configs()) == 4 and len(list_scenarios()) == 7
     for name in list_configs():
         load_config(name)
     for name in list_scenarios():
@@ -162,7 +162,7 @@ def _scenario_with(name, section, key, value):
 
 
 @pytest.mark.parametrize("name,section,key,value,valid", [
-    ("ats3-day269", "scenario", "n_sets", HUGE, "[1, 500] sets"),
+    ("ats3-day269", "scenario", "n_sets", HUGE, "[1, 1000] sets"),
     ("ats3-day269", "scenario", "scans_per_set", "0", "[1, 200] scans"),
     ("ats3-day269", "scenario", "transit_sigma_us", "-1.0", "[0, 1000] us"),
     ("ats3-day269", "attitude", "xi2_deg", "-200", "[-90, 90] deg"),
@@ -198,8 +198,8 @@ def test_scenario_timing_bias_out_of_range(tmp_path):
 
 
 @pytest.mark.parametrize("argv,needle", [
-    (["ats3-day269", "--sets", "501"], "--sets 501 is outside the valid range [1, 500] sets of [scenario] n_sets"),
-    (["ats3-day269", "--sets", HUGE], "is outside the valid range [1, 500] sets"),
+    (["ats3-day269", "--sets", "1001"], "--sets 1001 is outside the valid range [1, 1000] sets of [scenario] n_sets"),
+    (["ats3-day269", "--sets", HUGE], "is outside the valid range [1, 1000] sets"),
     (["explorer11", "--sets", "10001"], "--sets 10001 is outside the valid range [1, 10000] sets"),
     (["ats3-day269", "--noise-rate", "1e9"], "--noise-rate 1e+09 is outside the valid range [0, 200] Hz"),
 ])

@@ -57,7 +57,14 @@ def register(subparsers) -> None:
                    help="initialise from the truth's labels instead of identification (needs --truth)")
     p.add_argument("--free", help="comma-separated free parameters (default [solve] free + sddot_deg_s2)")
     p.add_argument("--axis-noise", type=float, default=None,
-                   help="spin-axis random walk, arcsec per sqrt(hour) (default 32.4: 14 arcmin in 28 days)")
+                   help="spin-axis random walk, arcsec per sqrt(hour) (default: [track] "
+                        "axis_noise_arcsec_per_sqrt_h, else 32.4: 14 arcmin in 28 days)")
+    p.add_argument("--rate-noise", type=float, default=None,
+                   help="spin-rate (sdot_deg_s) random walk, deg/s per sqrt(hour) (default: [track] "
+                        "rate_noise_deg_s_per_sqrt_h, else 0)")
+    p.add_argument("--accel-noise", type=float, default=None,
+                   help="spin-acceleration (sddot_deg_s2) random walk, deg/s^2 per sqrt(hour) (default: [track] "
+                        "accel_noise_deg_s2_per_sqrt_h, else 1e-5: Table 3-VI's jerk changes sddot by 8e-6 deg/s^2 an hour)")
     p.add_argument("--inflate", type=float, default=100.0,
                    help="initial covariance = batch covariance of the first data set times this (default 100)")
     p.add_argument("--aem", help="also write a CCSDS AEM (KVN, SPIN) of the final estimate over the pass")
@@ -298,6 +305,8 @@ def solution_document(res, cons, epoch, config, layout, args, noise, dropped=Non
     (pulses at a predicted blend of two sources on one slit, not used: :mod:`~spintrack.filters.scanner.blends`) and
     ``input_dropped`` (standard input's lines skipped, reason -> rows: ``dropped``, ``LiveRows.dropped``), each
     with a warning."""
+    import dataclasses
+
     import numpy as np
 
     from spintrack.filters.estimation.parameters import model_parameters
@@ -327,8 +336,7 @@ def solution_document(res, cons, epoch, config, layout, args, noise, dropped=Non
     doc["n_noise"] = res.n_noise
     doc["gentime_refreshes"] = res.n_refresh
     doc["engine"] = "scan"
-    doc["process_noise"] = {"axis_arcsec_per_sqrt_h": noise.axis_arcsec_per_sqrt_h,
-                            "slit_arcsec_per_sqrt_h": noise.slit_arcsec_per_sqrt_h}
+    doc["process_noise"] = dataclasses.asdict(noise)
     warnings = list(doc.get("warnings") or [])
     if doc["divergences"] >= 3 and len(res.updates) < 0.25 * max(res.n_pulses, 1):
         fixed_slits = [k for k in ("gamma_deg", "sigma_deg", "epsilon_deg") if k not in res.layout.free]
@@ -350,10 +358,32 @@ def solution_document(res, cons, epoch, config, layout, args, noise, dropped=Non
     return doc
 
 
+def process_noise(args, config):
+    """The filter's :class:`~spintrack.filters.scanner.state.ProcessNoise`: each random walk from its option
+    (``--axis-noise``, ``--rate-noise``, ``--accel-noise``), else the configuration's ``[track]`` key, else the
+    default; negative values are refused."""
+    from spintrack.filters.scanner.state import ProcessNoise
+
+    track = config.track
+    given = {"axis_arcsec_per_sqrt_h": (args.axis_noise, track.axis_noise_arcsec_per_sqrt_h, "--axis-noise"),
+             "slit_arcsec_per_sqrt_h": (None, track.slit_noise_arcsec_per_sqrt_h, None),
+             "rate_deg_s_per_sqrt_h": (args.rate_noise, track.rate_noise_deg_s_per_sqrt_h, "--rate-noise"),
+             "accel_deg_s2_per_sqrt_h": (args.accel_noise, track.accel_noise_deg_s2_per_sqrt_h, "--accel-noise")}
+    values = {}
+    for key, (option, configured, name) in given.items():
+        value = option if option is not None else configured
+        if value is None:
+            continue
+        if not value >= 0.0 or value == float("inf"):
+            raise UsageError(f"{name}: a random walk must be finite and >= 0, got {value}")
+        values[key] = float(value)
+    return ProcessNoise(**values)
+
+
 def cmd_track(args) -> int:
     from spintrack.filters.scanner.results import truth_state_errors
     from spintrack.filters.scanner.scan_engine import ScanTracker
-    from spintrack.filters.scanner.state import FilterSettings, ProcessNoise
+    from spintrack.filters.scanner.state import FilterSettings
     from spintrack.filters.scanner.tracker import batch_initializer
     from spintrack.filters.io.config import load_config
     from spintrack.filters.estimation.consistency import consistency_block
@@ -374,7 +404,7 @@ def cmd_track(args) -> int:
                          "--replay-speed: standard input arrives at its own pace (give a tape file)")
     if args.labels_from_truth and not args.truth:
         raise UsageError("--labels-from-truth needs --truth")
-    noise = ProcessNoise() if args.axis_noise is None else ProcessNoise(axis_arcsec_per_sqrt_h=args.axis_noise)
+    noise = process_noise(args, config)
     settings = FilterSettings(kind=args.filter, sigma_us=config.sensor.transit_sigma_us, process=noise)
     truth = read_truth(args.truth) if args.truth else None
 

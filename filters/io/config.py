@@ -123,6 +123,16 @@ class SolveConfig:
 
 
 @dataclass(frozen=True)
+class TrackConfig:
+    """``[track]``: the sequential filter's random-walk process noise (``spintrack track``; None: the default of
+    :class:`spintrack.filters.scanner.state.ProcessNoise`; the command line's options win)."""
+    axis_noise_arcsec_per_sqrt_h: float | None = None
+    slit_noise_arcsec_per_sqrt_h: float | None = None
+    rate_noise_deg_s_per_sqrt_h: float | None = None
+    accel_noise_deg_s2_per_sqrt_h: float | None = None
+
+
+@dataclass(frozen=True)
 class SpacecraftConfig:
     longitude_deg: float = -47.0
     latitude_deg: float = 0.0
@@ -138,6 +148,7 @@ class Config:
     solve: SolveConfig = field(default_factory=SolveConfig)
     spacecraft: SpacecraftConfig = field(default_factory=SpacecraftConfig)
     orbit: OrbitConfig | None = None
+    track: TrackConfig = field(default_factory=TrackConfig)
 
     def slit_parameters(self) -> dict:
         """Nominal slit angles as a parameter mapping."""
@@ -146,7 +157,7 @@ class Config:
 
 
 SECTIONS = {"sensor": SensorConfig, "search": SearchConfig, "apriori": AprioriConfig,
-            "solve": SolveConfig, "spacecraft": SpacecraftConfig, "orbit": OrbitConfig}
+            "solve": SolveConfig, "spacecraft": SpacecraftConfig, "orbit": OrbitConfig, "track": TrackConfig}
 TOP_LEVEL = {"frame"}
 
 

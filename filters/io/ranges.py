@@ -134,10 +134,14 @@ CONFIG_RANGES = {
     ("spacecraft", "longitude_deg"): ANGLE,
     ("spacecraft", "latitude_deg"): LATITUDE,
     **{("orbit", k): v for k, v in ORBIT.items()},
+    ("track", "axis_noise_arcsec_per_sqrt_h"): _r(0, 36000, "arcsec/sqrt(h)"),
+    ("track", "slit_noise_arcsec_per_sqrt_h"): _r(0, 36000, "arcsec/sqrt(h)"),
+    ("track", "rate_noise_deg_s_per_sqrt_h"): _r(0, 10, "deg/s/sqrt(h)"),
+    ("track", "accel_noise_deg_s2_per_sqrt_h"): _r(0, 0.01, "deg/s^2/sqrt(h)"),
 }
 
 SCENARIO_RANGES = {
-    ("scenario", "n_sets"): _count(1, 500, "sets"),
+    ("scenario", "n_sets"): _count(1, 1000, "sets"),
     ("scenario", "scans_per_set"): _count(1, 200, "scans"),
     ("scenario", "write_gap_s"): _r(0, 3600, "s"),
     ("scenario", "transit_sigma_us"): SIGMA_US,

@@ -174,8 +174,11 @@ def rerun_filter(doc, tape, config, truth=None, inflate=100.0):
 
     kind = str(doc["method"]).split("+")[0]
     pn = doc.get("process_noise") or {}
+    # a solution written before a walk existed had none of it (0.0), not today's default
     noise = ProcessNoise(axis_arcsec_per_sqrt_h=pn.get("axis_arcsec_per_sqrt_h", ProcessNoise().axis_arcsec_per_sqrt_h),
-                         slit_arcsec_per_sqrt_h=pn.get("slit_arcsec_per_sqrt_h", 0.0))
+                         slit_arcsec_per_sqrt_h=pn.get("slit_arcsec_per_sqrt_h", 0.0),
+                         rate_deg_s_per_sqrt_h=pn.get("rate_deg_s_per_sqrt_h", 0.0),
+                         accel_deg_s2_per_sqrt_h=pn.get("accel_deg_s2_per_sqrt_h", 0.0))
     settings = FilterSettings(kind=kind, sigma_us=config.sensor.transit_sigma_us, process=noise)
     layout = Layout(list(doc["free"]))
     rotation = None

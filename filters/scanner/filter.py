@@ -15,7 +15,7 @@ from typing import Sequence
 
 import numpy as np
 
-from spintrack.filters.scanner.state import ARCSEC_DEG, FilterSettings, Layout, State, taylor_shift, transition
+from spintrack.filters.scanner.state import FilterSettings, Layout, State, taylor_shift, transition
 
 @dataclass
 class Update:
@@ -57,12 +57,7 @@ class Filter:
         # pulse-width model (log width): Welford (n, mean, M2) per (source, slit) and for clutter
         self._wstat = np.zeros((len(self.names), 3, 3))
         self._wnoise = np.zeros(3)
-        noise = settings.process
-        qa = (noise.axis_arcsec_per_sqrt_h * ARCSEC_DEG) ** 2 / 3600.0
-        qs = (noise.slit_arcsec_per_sqrt_h * ARCSEC_DEG) ** 2 / 3600.0
-        self._qdiag = np.zeros(layout.n)
-        self._qdiag[layout.axis_idx] = qa
-        self._qdiag[layout.slit_idx] = qs
+        self._qdiag = settings.process.q_diag(layout)     # random walks per second (state.ProcessNoise)
         # internal state: time, reference time, x and P with the chain about t_ref, the fixed chain tail
         self.fixed = state.fixed
         self.t = self.t_ref = state.t

@@ -24,6 +24,8 @@ from spintrack.models.attitude import FixedAxis
 CHAIN = ("s0_deg", "sdot_deg_s", "sddot_deg_s2", "sdddot_deg_s3")
 ARCSEC_DEG = 1.0 / 3600.0
 DRIFT_ARCSEC_PER_SQRT_H = 14.0 * 60.0 / math.sqrt(28.0 * 24.0)   # Chapter 3 II.B: < 14 arcmin in 28 days
+# the spin acceleration's random walk: Table 3-VI's jerk (2.2e-9 deg/s^3) changes sddot by 8e-6 deg/s^2 an hour
+ACCEL_DEG_S2_PER_SQRT_H = 1e-5
 # relinearisation tolerances (deg, deg/s, ...): second-order term of the transit time below ~1e-8 s
 RELINEARISE = {"xi1_deg": 1e-2, "xi2_deg": 1e-2, "s0_deg": 1e-2, "sdot_deg_s": 5e-3, "sddot_deg_s2": 5e-4,
                "sdddot_deg_s3": 5e-5, "gamma_deg": 1e-2, "sigma_deg": 1e-2, "epsilon_deg": 1e-2}
@@ -42,16 +44,32 @@ def taylor_shift(n: int, tau: float) -> np.ndarray:
 class ProcessNoise:
     """Random-walk process noise in physical units.
 
-    ``axis_arcsec_per_sqrt_h``: xi1, xi2 (default: the report's drift,
-    32.4 arcsec/sqrt(h)); ``slit_arcsec_per_sqrt_h``: Gamma, sigma, epsilon. The azimuth terms have none:
-    the cubic azimuth is the model over a data set (Chapter 3 I.A), and a set's terms are re-estimated."""
+    ``axis_arcsec_per_sqrt_h``: xi1, xi2 (default: the report's drift, 32.4 arcsec/sqrt(h));
+    ``slit_arcsec_per_sqrt_h``: Gamma, sigma, epsilon; ``rate_deg_s_per_sqrt_h``: the spin rate ``sdot_deg_s``
+    (deg/s per sqrt(h)); ``accel_deg_s2_per_sqrt_h``: the spin acceleration ``sddot_deg_s2`` (deg/s^2 per
+    sqrt(h); default :data:`ACCEL_DEG_S2_PER_SQRT_H`: an eclipse spin-up whose acceleration changes, Table 3-VI's
+    jerk, is followed over hours; over one data set the walk moves the transit times by ~0.1 us). Each applies
+    only when its parameter is in the state. The azimuth-rate walks add on the diagonal of the terms about the
+    engine's reference time (the first pulse of each data set; docs/sequential.md, "Process noise")."""
 
     axis_arcsec_per_sqrt_h: float = DRIFT_ARCSEC_PER_SQRT_H
     slit_arcsec_per_sqrt_h: float = 0.0
+    rate_deg_s_per_sqrt_h: float = 0.0
+    accel_deg_s2_per_sqrt_h: float = ACCEL_DEG_S2_PER_SQRT_H
 
     @classmethod
     def none(cls) -> "ProcessNoise":
-        return cls(0.0, 0.0)
+        return cls(0.0, 0.0, 0.0, 0.0)
+
+    def q_diag(self, layout: "Layout") -> np.ndarray:
+        """The random walks' variance per second over the state (``layout.free``), deg^2/s (axis, slits),
+        (deg/s)^2/s (``sdot_deg_s``), (deg/s^2)^2/s (``sddot_deg_s2``)."""
+        q = np.zeros(layout.n)
+        q[layout.axis_idx] = (self.axis_arcsec_per_sqrt_h * ARCSEC_DEG) ** 2 / 3600.0
+        q[layout.slit_idx] = (self.slit_arcsec_per_sqrt_h * ARCSEC_DEG) ** 2 / 3600.0
+        q[layout.rate_idx] = self.rate_deg_s_per_sqrt_h ** 2 / 3600.0
+        q[layout.accel_idx] = self.accel_deg_s2_per_sqrt_h ** 2 / 3600.0
+        return q
 
 
 @dataclass(frozen=True)
@@ -97,6 +115,8 @@ class Layout:
         self.i_s = self.index.get("s0_deg")
         self.axis_idx = [self.index[k] for k in ("xi1_deg", "xi2_deg") if k in self.index]
         self.slit_idx = [self.index[k] for k in ("gamma_deg", "sigma_deg", "epsilon_deg") if k in self.index]
+        self.rate_idx = [self.index[k] for k in ("sdot_deg_s",) if k in self.index]
+        self.accel_idx = [self.index[k] for k in ("sddot_deg_s2",) if k in self.index]
         self.tol = np.array([RELINEARISE[k] for k in self.free])
 
 
@@ -163,13 +183,5 @@ def transition(layout: Layout, dt: float) -> np.ndarray:
 
 
 def process_covariance(layout: Layout, noise: ProcessNoise, dt: float) -> np.ndarray:
-    """Q over ``dt``: the axis and slit random walks on the diagonal (deg^2)."""
-    Q = np.zeros((layout.n, layout.n))
-    dt = abs(dt)
-    qa = (noise.axis_arcsec_per_sqrt_h * ARCSEC_DEG) ** 2 / 3600.0   # deg^2 per s
-    qs = (noise.slit_arcsec_per_sqrt_h * ARCSEC_DEG) ** 2 / 3600.0
-    for i in layout.axis_idx:
-        Q[i, i] = qa * dt
-    for i in layout.slit_idx:
-        Q[i, i] = qs * dt
-    return Q
+    """Q over ``dt``: the random walks of :meth:`ProcessNoise.q_diag` on the diagonal."""
+    return np.diag(noise.q_diag(layout) * abs(dt))
