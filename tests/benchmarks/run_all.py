@@ -140,6 +140,7 @@ BENCHMARKS = (
     ("bench_stream_latency", "bench_stream_latency"),
     ("bench_consistency", "bench_consistency"),
     ("bench_hard_cases", "bench_hard_cases"),
+    ("bench_long_pass", "bench_long_pass"),
     ("bench_navigation", "bench_navigation"),
     ("bench_probe", "bench_probe"),
     ("bench_moon_position", "bench_moon_position"),
