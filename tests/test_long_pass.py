@@ -55,3 +55,31 @@ def test_cubic_filter_ends_at_the_batch_over_the_same_pulses(spin_up):
         to_batch, to_truth = c[k]
         assert abs(to_batch) < 0.2, f"{k}: filter - batch = {to_batch:.3f} combined sigma"
         assert abs(to_truth) < 4.0, f"{k}: filter - truth = {to_truth:.2f} sigma"
+
+
+def test_process_noise_from_the_options_then_the_configuration():
+    import argparse
+    import math
+
+    from spintrack.filters.cli.common import UsageError
+    from spintrack.filters.cli.track import process_noise
+    from spintrack.filters.io.config import parse_config
+    from spintrack.filters.scanner.state import Layout
+    from spintrack.models.errors import InputError
+
+    cfg = parse_config("[track]\naccel_noise_deg_s2_per_sqrt_h = 2e-5\nrate_noise_deg_s_per_sqrt_h = 0.5\n", "c.toml")
+    args = argparse.Namespace(axis_noise=None, rate_noise=None, accel_noise=None)
+    noise = process_noise(args, cfg)
+    assert (noise.accel_deg_s2_per_sqrt_h, noise.rate_deg_s_per_sqrt_h) == (2e-5, 0.5)
+    assert noise.axis_arcsec_per_sqrt_h == ProcessNoise().axis_arcsec_per_sqrt_h
+    args.accel_noise = 3e-5
+    assert process_noise(args, cfg).accel_deg_s2_per_sqrt_h == 3e-5        # the option wins
+    # the variance per second on the state's diagonal: (deg/s^2)^2 per s = (value per sqrt(h))^2 / 3600
+    q = process_noise(args, cfg).q_diag(Layout(lp.FREE))
+    assert math.isclose(q[lp.FREE.index("sddot_deg_s2")], 3e-5 ** 2 / 3600.0, rel_tol=1e-15)
+    assert math.isclose(q[lp.FREE.index("sdot_deg_s")], 0.5 ** 2 / 3600.0, rel_tol=1e-15)
+    args.accel_noise = -1.0
+    with pytest.raises(UsageError, match="--accel-noise"):
+        process_noise(args, cfg)
+    with pytest.raises(InputError, match=r"c\.toml:2: \[track\] accel_noise_deg_s2_per_sqrt_h = 1 is outside"):
+        parse_config("[track]\naccel_noise_deg_s2_per_sqrt_h = 1\n", "c.toml")

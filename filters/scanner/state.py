@@ -50,7 +50,7 @@ class ProcessNoise:
     sqrt(h); default :data:`ACCEL_DEG_S2_PER_SQRT_H`: an eclipse spin-up whose acceleration changes, Table 3-VI's
     jerk, is followed over hours; over one data set the walk moves the transit times by ~0.1 us). Each applies
     only when its parameter is in the state. The azimuth-rate walks add on the diagonal of the terms about the
-    engine's reference time (the first pulse of each data set; docs/sequential.md, "Process noise")."""
+    engine's reference time (the first pulse of each data set; docs/sequential.md section 1)."""
 
     axis_arcsec_per_sqrt_h: float = DRIFT_ARCSEC_PER_SQRT_H
     slit_arcsec_per_sqrt_h: float = 0.0
