@@ -47,7 +47,15 @@ def run(n_sets=None, files=None) -> list:
     out = []
     for name, noise in (("default walk on sddot", ProcessNoise()),
                         ("no walk on sddot", dataclasses.replace(ProcessNoise(), accel_deg_s2_per_sqrt_h=0.0))):
-        res, dt = lp.track(tape, noise)
+        try:
+            res, dt = lp.track(tape, noise)
+        except RuntimeError as exc:          # every segment diverged and no acquisition after the last held
+            why = str(exc)
+            row = {"case": name, "sets": sets, "rows": len(tape), "failed": why[:300],
+                   "alarms": why.count("divergence at"), "acquisitions_failed": why.count("acquisition failed")}
+            out.append(row)
+            print(row, flush=True)
+            continue
         row = {"case": name, "sets": sets, "rows": len(tape), "sim_s": t_sim, "track_s": dt,
                "pulses_per_s": res.n_pulses / dt, **lp.summary(res),
                "events": [(e["event"], round(float(e["t"]), 1)) for e in res.events]}
@@ -66,6 +74,10 @@ def bench_long_pass(n_sets=None, files=None) -> list:
     rows = []
     for r in run(n_sets, files):
         what = (f"Long pass {r['sets']} sets ({r['rows']} rows, seed {SEED}), EKF, {r['case']}")
+        if "failed" in r:
+            rows.append((what, f"{r['alarms']} alarm(s), then no acquisition held", f"{r['acquisitions_failed']} "
+                         f"acquisitions failed: no solution", "0 alarms, 1 segment, < 0.2 sigma of the batch"))
+            continue
         result = f"{r['alarms']} alarm(s), {r['segments']} segment(s), {r['pulses_per_s'] / 1e3:.0f}k pulses/s"
         detail = f"{r['updates']} updates of {r['pulses']} pulses"
         if "compare" in r:
