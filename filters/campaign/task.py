@@ -129,7 +129,7 @@ def _track(task, tape, config, truth, files):
     from spintrack.filters.scanner.tracker import batch_initializer
 
     layout = Layout(list(task.free) if task.free else list(dict.fromkeys(list(config.solve.free) + ["sddot_deg_s2"])))
-    noise = ProcessNoise()
+    noise = ProcessNoise.configured(config.track)
     settings = FilterSettings(kind=task.filter, sigma_us=config.sensor.transit_sigma_us, process=noise)
     rotation = _rotation(config, tape)
     init = batch_initializer(config, layout.free, labels=None, rotation=rotation, frame=config.frame)

@@ -58,7 +58,14 @@ def register(subparsers) -> None:
                    help="initialise from the truth's labels instead of identification (needs --truth)")
     p.add_argument("--free", help="comma-separated free parameters (default [solve] free + sddot_deg_s2)")
     p.add_argument("--axis-noise", type=float, default=None,
-                   help="spin-axis random walk, arcsec per sqrt(hour) (default 32.4: 14 arcmin in 28 days)")
+                   help="spin-axis random walk, arcsec per sqrt(hour) (default: [track] "
+                        "axis_noise_arcsec_per_sqrt_h, else 32.4: 14 arcmin in 28 days)")
+    p.add_argument("--rate-noise", type=float, default=None,
+                   help="spin-rate (sdot_deg_s) random walk, deg/s per sqrt(hour) (default: [track] "
+                        "rate_noise_deg_s_per_sqrt_h, else 0)")
+    p.add_argument("--accel-noise", type=float, default=None,
+                   help="spin-acceleration (sddot_deg_s2) random walk, deg/s^2 per sqrt(hour) (default: [track] "
+                        "accel_noise_deg_s2_per_sqrt_h, else 1e-5: Table 3-VI's jerk changes sddot by 8e-6 deg/s^2 an hour)")
     p.add_argument("--inflate", type=float, default=100.0,
                    help="initial covariance = batch covariance of the first data set times this (default 100)")
     p.add_argument("--aem", help="also write a CCSDS AEM (KVN, SPIN) of the final estimate over the pass")
@@ -285,10 +292,25 @@ def _print_event(e):
           file=sys.stderr, flush=True)
 
 
+def process_noise(args, config):
+    """The filter's :class:`~spintrack.filters.scanner.state.ProcessNoise`: each random walk from its option
+    (``--axis-noise``, ``--rate-noise``, ``--accel-noise``), else the configuration's ``[track]`` key, else the
+    default; negative values are refused."""
+    from spintrack.filters.scanner.state import ProcessNoise
+
+    given = {"axis_arcsec_per_sqrt_h": (args.axis_noise, "--axis-noise"),
+             "rate_deg_s_per_sqrt_h": (args.rate_noise, "--rate-noise"),
+             "accel_deg_s2_per_sqrt_h": (args.accel_noise, "--accel-noise")}
+    for value, name in given.values():
+        if value is not None and (not value >= 0.0 or value == float("inf")):
+            raise UsageError(f"{name}: a random walk must be finite and >= 0, got {value}")
+    return ProcessNoise.configured(config.track, **{k: v for k, (v, _) in given.items()})
+
+
 def cmd_track(args) -> int:
     from spintrack.filters.scanner.results import truth_state_errors
     from spintrack.filters.scanner.scan_engine import ScanTracker
-    from spintrack.filters.scanner.state import FilterSettings, ProcessNoise
+    from spintrack.filters.scanner.state import FilterSettings
     from spintrack.filters.scanner.tracker import batch_initializer
     from spintrack.filters.io.config import load_config
     from spintrack.filters.estimation.consistency import consistency_block
@@ -309,7 +331,7 @@ def cmd_track(args) -> int:
                          "--replay-speed: standard input arrives at its own pace (give a tape file)")
     if args.labels_from_truth and not args.truth:
         raise UsageError("--labels-from-truth needs --truth")
-    noise = ProcessNoise() if args.axis_noise is None else ProcessNoise(axis_arcsec_per_sqrt_h=args.axis_noise)
+    noise = process_noise(args, config)
     settings = FilterSettings(kind=args.filter, sigma_us=config.sensor.transit_sigma_us, process=noise)
     truth = read_truth(args.truth) if args.truth else None
 

@@ -17,6 +17,8 @@ def solution_document(res, cons, epoch, config, layout, args, noise, dropped=Non
     (pulses at a predicted blend of two sources on one slit, not used: :mod:`~spintrack.filters.scanner.blends`) and
     ``input_dropped`` (standard input's lines skipped, reason -> rows: ``dropped``, ``LiveRows.dropped``), each
     with a warning."""
+    import dataclasses
+
     import numpy as np
 
     from spintrack.filters.estimation.parameters import model_parameters
@@ -46,8 +48,7 @@ def solution_document(res, cons, epoch, config, layout, args, noise, dropped=Non
     doc["n_noise"] = res.n_noise
     doc["gentime_refreshes"] = res.n_refresh
     doc["engine"] = "scan"
-    doc["process_noise"] = {"axis_arcsec_per_sqrt_h": noise.axis_arcsec_per_sqrt_h,
-                            "slit_arcsec_per_sqrt_h": noise.slit_arcsec_per_sqrt_h}
+    doc["process_noise"] = dataclasses.asdict(noise)
     warnings = list(doc.get("warnings") or [])
     if doc["divergences"] >= 3 and len(res.updates) < 0.25 * max(res.n_pulses, 1):
         fixed_slits = [k for k in ("gamma_deg", "sigma_deg", "epsilon_deg") if k not in res.layout.free]
