@@ -34,8 +34,13 @@ def read_input_bytes(path) -> bytes:
     try:
         return Path(path).read_bytes()
     except OSError as exc:
-        reason = next((text for kind, text in _REASONS if isinstance(exc, kind)), None)
-        raise InputError(path, None, f"cannot read: {reason or (exc.strerror or str(exc)).lower()}") from None
+        raise cannot_read(path, exc) from None
+
+
+def cannot_read(path, exc: OSError) -> InputError:
+    """The :class:`InputError` ``PATH: cannot read: REASON`` of an ``OSError`` met opening or reading ``path``."""
+    reason = next((text for kind, text in _REASONS if isinstance(exc, kind)), None)
+    return InputError(path, None, f"cannot read: {reason or (exc.strerror or str(exc)).lower()}")
 
 
 def decode_utf8(data: bytes, path, *, bom: bool = False) -> str:

@@ -31,15 +31,16 @@ from __future__ import annotations
 import io
 import math
 import re
+import sys
 from itertools import compress, repeat
 from typing import Iterator
 
 import numpy as np
 
 from spintrack.filters.io.tape import (_INT_RE, _KIND_DTYPE, _KIND_SET, _NAN, _SPACES, COLUMNS, KINDS,
-                                       REQUIRED_COLUMNS, TAPE_FORMAT, Tape, TapeRow, _read_bytes, _show,
+                                       REQUIRED_COLUMNS, TAPE_FORMAT, Tape, TapeRow, _show,
                                        parse_epoch)
-from spintrack.models.errors import InputError
+from spintrack.models.errors import InputError, cannot_read
 
 # ---------------------------------------------------------------------------
 # Line-level parsing shared by the whole-file and the streaming reader
@@ -122,7 +123,7 @@ class _Rows:
         self.name = name
         self.ncols = len(header.columns)
         self.columns = header.columns
-        idx = header.index
+        idx = self.index = header.index
         self.i_set, self.i_t, self.i_kind = idx["set"], idx["t"], idx["kind"]
         self.i_width = idx.get("width")
         self.i_amp = idx.get("amplitude")
@@ -197,15 +198,16 @@ class _Rows:
         raise InputError(self.name, lineno, f"{col}: {_show(text)} is not a decimal number")
 
 
-def _stream_lines(stream, name: str) -> Iterator[tuple[int, str]]:
+def _stream_lines(stream, name: str, start: int = 0) -> Iterator[tuple[int, str]]:
     """(line number, line) from a text or binary stream, one ``readline`` at a time.
 
     Lines lose their ``\\n`` and one ``\\r`` before it; a byte-order mark at
     the start of line 1 is dropped; bytes are decoded as strict UTF-8. A line of a binary
     stream that is not UTF-8 comes as an :class:`InputError` in place of its text (raised by
-    the reader at that line; the lines after it can still be read).
+    the reader at that line; the lines after it can still be read). ``start``: the lines before the
+    stream's first (a block of a file, :class:`TapeBlocks`).
     """
-    lineno = 0
+    lineno = start
     while True:
         try:
             raw = stream.readline()
@@ -270,17 +272,21 @@ class TapeStream:
         self._rows = _Rows(self.name, header)
 
     def __iter__(self) -> Iterator[TapeRow]:
-        rows = self._rows
-        for lineno, line in self._lines:
-            if isinstance(line, InputError):
-                raise line
-            row = rows.parse(line, lineno)
-            if row is not None:
-                yield row
+        return _parsed(self._rows, self._lines)
 
     def read_all(self) -> Tape:
         """The remaining rows as a :class:`Tape`."""
         return Tape.from_rows(self.epoch, self.metadata, self)
+
+
+def _parsed(rows: _Rows, lines) -> Iterator[TapeRow]:
+    """The rows of ``(line number, line)`` pairs (:func:`_stream_lines`) by the reference parser ``rows``."""
+    for lineno, line in lines:
+        if isinstance(line, InputError):
+            raise line
+        row = rows.parse(line, lineno)
+        if row is not None:
+            yield row
 
 
 def iter_tape(stream, name: str = "<stdin>") -> TapeStream:
@@ -393,45 +399,118 @@ _NOT_FLOAT_CHARS = str.maketrans("", "", "0123456789eE+-.")
 _NOT_INT_CHARS = str.maketrans("", "", "0123456789+-")
 
 
+CHUNK_BYTES = 1 << 20      # a tape file's body is read and parsed in blocks of about this many bytes (whole lines)
+_COLUMN_DTYPES = (("set_id", np.int64), ("t", np.float64), ("kind", _KIND_DTYPE), ("width", np.float64),
+                  ("amplitude", np.float64))
+
+
+class TapeBlocks:
+    """A ``spintrack-tape/1`` file (``'-'``: standard input) read block by block, in bounded memory.
+
+    The header is read and checked when the object is made (:attr:`metadata`, :attr:`epoch`); iterating
+    yields the rows as :class:`Tape` pieces in file order, each the rows of a block of about
+    :data:`CHUNK_BYTES` bytes of whole lines (never an empty piece). A block takes the vectorised fast
+    path when it is clean and otherwise the line-by-line reference parser of :class:`TapeStream` (which
+    gives the exact error and line); the order of ``t`` is checked across blocks. Errors raise
+    :class:`InputError` at the offending row, after the pieces before it were yielded. Single pass;
+    the file is closed when the iteration ends (or by :meth:`close`). :attr:`n_rows` and :attr:`last_t`
+    count what was yielded so far.
+    """
+
+    def __init__(self, path, chunk_bytes: int | None = None):
+        self.name = "<stdin>" if str(path) == "-" else str(path)
+        if str(path) == "-":
+            self._file, self._owned = sys.stdin.buffer, False
+        else:
+            try:
+                self._file, self._owned = open(path, "rb"), True
+            except OSError as exc:
+                raise cannot_read(self.name, exc) from None
+        try:
+            self._ts = TapeStream(self._file, self.name)
+        except BaseException:
+            self.close()
+            raise
+        self.metadata: dict[str, str] = self._ts.metadata
+        self.epoch: str = self._ts.epoch
+        self.chunk_bytes = int(chunk_bytes or CHUNK_BYTES)
+        self.n_rows = 0
+        self.last_t = None
+
+    def close(self) -> None:
+        if self._owned:
+            self._file.close()
+
+    def _read(self) -> bytes:
+        try:
+            return self._file.read(self.chunk_bytes)
+        except OSError as exc:
+            raise cannot_read(self.name, exc) from None
+
+    def __iter__(self) -> Iterator[Tape]:
+        lineno, rest = self._ts.column_line, b""
+        try:
+            while True:
+                data = self._read()
+                block = rest + data
+                if data:
+                    cut = block.rfind(b"\n") + 1
+                    if cut == 0:
+                        rest = block
+                        continue
+                    block, rest = block[:cut], block[cut:]
+                if block:
+                    piece = self._block(block, lineno)
+                    lineno += block.count(b"\n") + (not block.endswith(b"\n"))
+                    if len(piece):
+                        self.n_rows += len(piece)
+                        self.last_t = float(piece.t[-1])
+                        yield piece
+                if not data:
+                    return
+        finally:
+            self.close()
+
+    def _block(self, block: bytes, before: int) -> Tape:
+        """The rows of ``block`` (whole lines; ``before``: the lines before it)."""
+        rows = self._ts._rows
+        try:
+            arrays = _fast_body(block.decode("utf-8"), rows.index, rows.ncols, rows.last_t)
+        except UnicodeDecodeError:
+            arrays = None
+        if arrays is None:
+            return Tape.from_rows(self.epoch, self.metadata,
+                                  _parsed(rows, _stream_lines(io.BytesIO(block), self.name, before)))
+        n = len(arrays[1])
+        if n:
+            rows.last_t, rows.last_line = float(arrays[1][-1]), before + n
+        return Tape(self.epoch, self.metadata, *arrays)
+
+
 def read_tape(path) -> Tape:
     """Read a whole ``spintrack-tape/1`` file (``'-'`` reads standard input).
 
-    Vectorised fast path for clean files; anything unusual (spaces around
-    fields, blank lines, errors) goes through the line-by-line reference
-    parser of :class:`TapeStream`, which gives the exact error and line.
+    Read block by block (:class:`TapeBlocks`): a vectorised fast path for clean blocks; anything unusual
+    (spaces around fields, blank lines, errors) goes through the line-by-line reference parser of
+    :class:`TapeStream`, which gives the exact error and line. The pieces are joined column by column,
+    so the memory needed is about 1.5 times the final arrays (68 bytes a row) and one block's parse.
     Raises :class:`InputError`.
     """
-    data, name = _read_bytes(path)
-    try:
-        text = data.decode("utf-8-sig")
-    except UnicodeDecodeError:
-        return _slow_read(data, name)
-    header = _Header(name)
-    pos, lineno, body = 0, 0, None
-    while True:
-        nl = text.find("\n", pos)
-        line = text[pos:] if nl < 0 else text[pos:nl]
-        if nl < 0 and not line:
-            break
-        lineno += 1
-        if line.endswith("\r"):
-            line = line[:-1]
-        if header.feed(line, lineno):
-            body = "" if nl < 0 else text[nl + 1:]
-            break
-        if nl < 0:
-            break
-        pos = nl + 1
-    if body is None:
-        header.finish(lineno)
-    arrays = _fast_body(body, header)
-    if arrays is None:
-        return _slow_read(data, name)
-    return Tape(header.metadata["epoch"], header.metadata, *arrays)
+    blocks = TapeBlocks(path)
+    return join_pieces(blocks.epoch, blocks.metadata, list(blocks))
 
 
-def _slow_read(data: bytes, name: str) -> Tape:
-    return TapeStream(io.BytesIO(data), name).read_all()
+def join_pieces(epoch: str, metadata: dict, pieces: list) -> Tape:
+    """One :class:`Tape` of the pieces (e.g. of :class:`TapeBlocks`), in order; the pieces are emptied on the way
+    (each column is freed once joined)."""
+    columns = {}
+    for name, dtype in _COLUMN_DTYPES:
+        parts = [getattr(p, name) for p in pieces]
+        for p in pieces:
+            setattr(p, name, None)
+        columns[name] = np.concatenate(parts) if parts else np.zeros(0, dtype)
+        del parts
+    return Tape(epoch, dict(metadata), **columns)
 
 
 def _float_column(col: list[str], optional: bool) -> np.ndarray | None:
@@ -454,22 +533,22 @@ def _float_column(col: list[str], optional: bool) -> np.ndarray | None:
     return None if np.isinf(values).any() else values
 
 
-def _fast_body(body: str, header: _Header):
-    """Arrays (set, t, kind, width, amplitude) of a clean body, else None."""
-    idx = header.index
-    ncols = len(header.columns)
+def _fast_body(body: str, idx: dict, ncols: int, last_t: float = -math.inf):
+    """Arrays (set, t, kind, width, amplitude) of a clean block of whole lines (``last_t``: the time of the row
+    before it), else None."""
+    if "\r" in body:
+        body = body.replace("\r\n", "\n")
     if body.endswith("\n"):
         body = body[:-1]
     if not body:
-        return (np.zeros(0, np.int64), np.zeros(0), np.zeros(0, _KIND_DTYPE), np.zeros(0), np.zeros(0))
-    if "\r" in body:
-        body = body.replace("\r\n", "\n")
+        return None  # a blank line: the reference parser skips it
     if body.startswith("#") or "\n#" in body:
         return None
     lines = body.split("\n")
     n = len(lines)
     if set(map(str.count, lines, repeat(","))) != {ncols - 1}:
         return None  # wrong field count or blank lines
+    del lines
     flat = body.replace("\n", ",").split(",")
 
     def column(name):
@@ -483,7 +562,7 @@ def _fast_body(body: str, header: _Header):
     except (ValueError, OverflowError):
         return None
     t = _float_column(column("t"), optional=False)
-    if t is None or (n > 1 and bool((t[1:] < t[:-1]).any())):
+    if t is None or t[0] < last_t or (n > 1 and bool((t[1:] < t[:-1]).any())):
         return None
     kind_col = column("kind")
     if not set(kind_col) <= _KIND_SET:
