@@ -248,6 +248,17 @@ def _replay(engine, tape, speed, show, arrived=None, every=PROVISIONAL_EVERY_S):
         engine.push(sid[i], t[i], kind[i], width[i], i)
 
 
+def _push_blocks(engine, blocks) -> None:
+    """Push a tape file's rows block by block (:class:`~spintrack.filters.io.tape_reader.TapeBlocks`): the engine
+    tracks a data set when it ends, so this is the same as pushing the whole tape, rows numbered from 0."""
+    import numpy as np
+
+    n = 0
+    for piece in blocks:
+        engine.push_rows(piece.set_id, piece.t, piece.kind, piece.width, np.arange(n, n + len(piece)))
+        n += len(piece)
+
+
 def _callbacks(stream, view, engine, live):
     """``(on_update, on_event)`` of the engine: ``--stream``'s lines and the ``--live`` view (``engine()``: the
     engine, for the view's counts; ``live``: standard input's rows), both fed by the one engine."""
@@ -378,17 +389,22 @@ def cmd_track(args) -> int:
     settings = FilterSettings(kind=args.filter, sigma_us=config.sensor.transit_sigma_us, process=noise)
     truth = read_truth(args.truth) if args.truth else None
 
-    tape = rows = live = None
+    tape = rows = live = blocks = None
     if args.tape == "-":
         ts, source, live = _rows_from_stdin()
         rows, epoch = iter(live), ts.epoch
-    else:
+    elif args.live or args.replay_speed is not None:
         from spintrack.filters.io.tape_reader import read_tape
 
         tape = read_tape(args.tape)
         epoch = tape.epoch
         if args.aem:
             aem_sampling(args.aem_step, tape, args.tape)
+    else:   # a file: read and tracked block by block, in bounded memory (the same solution as the whole tape)
+        from spintrack.filters.io.tape_reader import TapeBlocks
+
+        blocks = TapeBlocks(args.tape)
+        epoch = blocks.epoch
 
     rotation = None
     if config.frame == "mean-of-date":
@@ -412,8 +428,10 @@ def cmd_track(args) -> int:
     arrived = view.arrived if view is not None else None
     with _display(view):
         try:
-            if rows is None and view is None and args.replay_speed is None:
-                engine.push_rows(tape.set_id, tape.t, tape.kind, tape.width)
+            if blocks is not None:
+                _push_blocks(engine, blocks)
+                if args.aem:     # the tape's span, known once it is read: checked before any output
+                    aem_sampling(args.aem_step, None, args.tape, span_s=blocks.last_t or 0.0)
             elif rows is None:
                 _replay(engine, tape, args.replay_speed, on_update, arrived, every)
             else:
