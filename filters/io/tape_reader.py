@@ -492,12 +492,48 @@ def read_tape(path) -> Tape:
 
     Read block by block (:class:`TapeBlocks`): a vectorised fast path for clean blocks; anything unusual
     (spaces around fields, blank lines, errors) goes through the line-by-line reference parser of
-    :class:`TapeStream`, which gives the exact error and line. The pieces are joined column by column,
-    so the memory needed is about 1.5 times the final arrays (68 bytes a row) and one block's parse.
+    :class:`TapeStream`, which gives the exact error and line. A file's lines are counted first and the
+    columns allocated once (68 bytes a row), so the memory needed is the final arrays and one block's
+    parse; standard input's pieces are joined column by column (about 1.5 times the arrays).
     Raises :class:`InputError`.
     """
     blocks = TapeBlocks(path)
-    return join_pieces(blocks.epoch, blocks.metadata, list(blocks))
+    n_max = None if str(path) == "-" else _count_lines(blocks)
+    if n_max is None:
+        return join_pieces(blocks.epoch, blocks.metadata, list(blocks))
+    columns = {name: np.empty(n_max, dtype) for name, dtype in _COLUMN_DTYPES}
+    pos, extra = 0, []
+    for piece in blocks:
+        m = len(piece)
+        if extra or pos + m > n_max:       # the file grew while it was read: the rest joined at the end
+            extra.append(piece)
+            continue
+        for name, _ in _COLUMN_DTYPES:
+            columns[name][pos:pos + m] = getattr(piece, name)
+        pos += m
+    for name, col in columns.items():
+        columns[name] = col[:pos] if pos > 0.9 * n_max else col[:pos].copy()
+    if extra:
+        head = Tape(blocks.epoch, blocks.metadata, **columns)
+        return join_pieces(blocks.epoch, blocks.metadata, [head] + extra)
+    return Tape(blocks.epoch, dict(blocks.metadata), **columns)
+
+
+def _count_lines(blocks: TapeBlocks) -> int | None:
+    """An upper bound of the data rows after the column line (its newlines, plus one), from the file's size
+    on disk; None when the file cannot be read from the start again."""
+    f = blocks._file
+    try:
+        if not f.seekable():
+            return None
+        start = f.tell()
+        n = 1
+        while chunk := f.read(1 << 24):
+            n += chunk.count(b"\n")
+        f.seek(start)
+    except (OSError, ValueError):
+        return None
+    return n
 
 
 def join_pieces(epoch: str, metadata: dict, pieces: list) -> Tape:

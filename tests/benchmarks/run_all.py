@@ -147,6 +147,7 @@ BENCHMARKS = (
     ("bench_sun_earth", "bench_sun_earth"),
     ("bench_sun_earth_batch", "bench_sun_earth_batch"),
     ("bench_sun_earth_filter", "bench_sun_earth_filter"),
+    ("bench_memory", "bench_memory"),
 )
 
 
