@@ -146,7 +146,7 @@ class Tape:
             kind = kind.astype(str)
             if kind.size and int(np.char.str_len(kind).max()) > 9:
                 raise ValueError("Tape.kind holds strings longer than any kind (would be truncated)")
-        self.kind = kind.astype(_KIND_DTYPE).reshape(-1)
+        self.kind = kind.astype(_KIND_DTYPE, copy=False).reshape(-1)   # no copy of a '<U9' column (36 bytes a row)
         self.width = np.asarray(self.width, dtype=np.float64).reshape(-1)
         self.amplitude = np.asarray(self.amplitude, dtype=np.float64).reshape(-1)
         n = len(self.t)
