@@ -23,8 +23,9 @@ physical line and the reason):
   data would be lost).
 
 The line-by-line reference parser (:class:`TapeStream`) gives the exact error
-and line; :func:`read_tape` takes a vectorised fast path for clean files and
-falls back to it for anything unusual.
+and line; :func:`read_tape` and :class:`TapeBlocks` read a file in blocks of
+whole lines (bounded memory), each by a vectorised fast path when it is clean
+and by the reference parser for anything unusual.
 """
 from __future__ import annotations
 
