@@ -189,7 +189,7 @@ def test_report_of_a_solution_without_rms(pass_, tmp_path, capsys):
     assert main(["report", str(tmp_path / "s.json"), "--tape", str(tape), "--truth", str(truth), "--plots", str(plots),
                  "--quiet"]) == 0, capsys.readouterr().err
     md = (plots / "report.md").read_text()
-    found = re.search(r"recomputed RMS residual ([0-9.]+) us \(file: nan us\)", md)
+    found = re.search(r"recomputed RMS residual ([0-9.]+) µs \(file: nan µs\)", md)
     assert found, md[:2000]
     assert abs(float(found.group(1)) - rms_solver) < 0.05 + 1e-3 * rms_solver, (found.group(0), rms_solver)
 
