@@ -8,8 +8,8 @@ files as text (``ids.csv``, ``solution.json``, ``track.json``, for a simulation 
 and a worker killed mid-task leaves nothing behind.
 
 It calls the library functions the single commands call (docs/api.md): ``simulate``,
-``identify_tape``, ``batch.solve`` with the default free set widened as ``spintrack solve`` does it
-(:func:`~spintrack.filters.estimation.free_set.solve_with_default_free`), ``solve_per_set``,
+``identify_tape``, the batch solve of ``spintrack solve``
+(:func:`~spintrack.filters.identify.tape_solution.solve_identified`: default free set widened), ``solve_per_set``,
 ``track_tape`` with ``track``'s initialiser, ``consistency_block``; the documents are those of
 ``solve --per-set`` and ``track``. Bad input (an unreadable tape, a failed identification, a filter
 that never acquired) is a failed task with its reason, never an exception out of the task.
@@ -77,9 +77,8 @@ def _solve(task, tape, config, ident, labels, files):
     """``spintrack solve --per-set``: (the tape's solution, {set: solution}, its document)."""
     import numpy as np
 
-    from spintrack.filters.estimation import batch, observations, parameters
-    from spintrack.filters.estimation.free_set import solve_with_default_free
-    from spintrack.filters.identify.starting_values import starting_values
+    from spintrack.filters.estimation import batch, observations
+    from spintrack.filters.identify.tape_solution import solve_identified
     from spintrack.filters.io.solution import solution_document, validate
     from spintrack.models.attitude import model_by_name
 
@@ -92,18 +91,7 @@ def _solve(task, tape, config, ident, labels, files):
         raise Failed(f"only {len(obs)} labelled star/planet transits for {len(free)} free parameters")
     sigma_us = config.sensor.transit_sigma_us
 
-    def solve_free(names):
-        return batch.solve(obs, starting_values(obs, config, model, ident, rotation, list(names)), list(names),
-                           model=model, sigma_us=sigma_us, reject_k=REJECT_K)
-
-    if task.free:
-        sol = solve_free(free)
-    else:
-        sol, chosen, note = solve_with_default_free(solve_free, free, parameters.model_parameters(model))
-        free = list(chosen)
-        if note:
-            sol.warnings.append(note)
-    start = starting_values(obs, config, model, ident, rotation, free)
+    sol, free, start = solve_identified(obs, config, model, ident, rotation, free, not task.free, sigma_us, REJECT_K)
     per = batch.solve_per_set(obs, {**start, **sol.parameters}, free, model=model, sigma_us=sigma_us,
                               reject_k=REJECT_K)
     extra = {"labels_from": "identification" if ident is not None else "truth", "skipped": dict(obs.skipped),

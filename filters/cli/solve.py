@@ -85,7 +85,6 @@ def cmd_solve(args) -> int:
     if args.labels and args.truth:
         raise UsageError("give --labels or --truth, not both")
 
-    from spintrack.filters.identify.starting_values import starting_values
     from spintrack.filters.io.labels import read_labels, read_truth_labels
 
     ident = None
@@ -117,20 +116,11 @@ def cmd_solve(args) -> int:
     reject_k = args.reject_k if args.reject_k and args.reject_k > 0 else None
     sigma_us = config.sensor.transit_sigma_us
 
-    def solve_free(names_free):
-        start_free = starting_values(obs, config, model, ident, rotation, list(names_free), azimuth_history=True)
-        return batch.solve(obs, start_free, list(names_free), model=model, sigma_us=sigma_us, reject_k=reject_k, joint=args.joint)
+    from spintrack.filters.identify.tape_solution import solve_identified
 
-    if args.free or model.name != "fixed-axis":
-        sol = solve_free(free)
-    else:   # the configuration's default: widened when the residuals show it does not fit (issue 14)
-        from spintrack.filters.estimation.free_set import solve_with_default_free
-
-        sol, chosen, note = solve_with_default_free(solve_free, free, names)
-        free = list(chosen)
-        if note:
-            sol.warnings.append(note)
-    start = starting_values(obs, config, model, ident, rotation, free, azimuth_history=True)
+    widen = not args.free and model.name == "fixed-axis"    # the configuration's default free set (issue 14)
+    sol, free, start = solve_identified(obs, config, model, ident, rotation, free, widen, sigma_us, reject_k,
+                                        joint=args.joint)
     extra = {"labels_from": "labels" if args.labels else "truth" if args.truth else "identification",
              "skipped": dict(obs.skipped)}
     summaries = [batch.format_summary(sol, "joint solution" if args.joint else "batch solution")]
